@@ -1,0 +1,1 @@
+"""The console: controllers, stage interface, control loop, API and command line."""

@@ -1,0 +1,7 @@
+"""The physics of the combined piezo-VCM stage of Liu & Wang: plant, electronics, simulated device."""
+
+from sim.params import ParameterError, StageParams
+from sim.physics import derivatives
+from sim.stage import PulseBusyError, Reading, SimStage
+
+__all__ = ["ParameterError", "PulseBusyError", "Reading", "SimStage", "StageParams", "derivatives"]

@@ -1,0 +1,165 @@
+"""`SimStage`: the simulated stage as a device, commands in and readings out.
+
+It behaves as the hardware does: VCM and PZT commands pass through 16-bit DACs and amplifiers,
+the table position is seen only through the quantized, noisy gap sensor, the coil current through
+the amplifier's current monitor. Time moves only when `advance` is called, so a controller runs
+against it in simulated time, as fast as the machine allows.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sim.electronics import dac_bipolar, dac_unipolar, gap_sensor, quantize, require_finite
+from sim.integrator import (
+    DEFAULT_ATOL,
+    DEFAULT_RTOL,
+    W_EVALS,
+    W_REJECTS,
+    W_STEPS,
+    advance,
+    linear_propagators,
+    new_work,
+    pzt_voltage,
+)
+from sim.params import StageParams
+from sim.physics import I_COIL, STATE_SIZE, X_TABLE
+
+MAX_PULSE_WIDTH_S = 1.0
+NOISE_BLOCK = 4096
+
+
+class PulseBusyError(RuntimeError):
+    """A PZT pulse was fired while the previous one is still on."""
+
+
+class Reading(NamedTuple):
+    """What the hardware reports at one instant."""
+
+    time_s: float
+    position_m: float
+    coil_current_a: float
+    out_of_range: bool
+
+
+class SimStage:
+    """The simulated stage. `params` defaults to the reference stage; `seed` fixes sensor noise."""
+
+    def __init__(self, params: StageParams | None = None, seed: int = 0, *,
+                 atol: NDArray[np.float64] | None = None, rtol: float | None = None) -> None:
+        self.params = params if params is not None else StageParams.reference()
+        self._p = self.params.vector
+        self._atol = np.array(DEFAULT_ATOL if atol is None else atol, dtype=np.float64)
+        self._rtol = DEFAULT_RTOL if rtol is None else float(rtol)
+        self._x = np.zeros(STATE_SIZE)
+        self._t = 0.0
+        self._rng = np.random.default_rng(seed)
+        self._noise: list[float] = []
+        self._noise_next = NOISE_BLOCK
+        self._vcm_v = 0.0
+        self._knots_t = np.zeros(4)
+        self._knots_v = np.zeros(4)
+        self._n_knots = 0
+        self._work, self._scratch = new_work()
+        self._phi, self._gamma, self._ab = linear_propagators(self.params)
+        self._linear_stats = np.zeros(2, dtype=np.int64)
+        self.pulses_fired = 0
+
+    @property
+    def time_s(self) -> float:
+        return self._t
+
+    @property
+    def true_state(self) -> NDArray[np.float64]:
+        """(xi, xi_dot, X, X_dot, z, I), SI: for tests and plots, never for a controller."""
+        return self._x.copy()
+
+    @property
+    def true_position_m(self) -> float:
+        return float(self._x[X_TABLE])
+
+    @property
+    def vcm_voltage_v(self) -> float:
+        """The VCM amplifier's commanded output after the DAC (before the current limit)."""
+        return self._vcm_v
+
+    @property
+    def pzt_voltage_v(self) -> float:
+        """The PZT amplifier's output now."""
+        return float(pzt_voltage(self._t, self._knots_t, self._knots_v, self._n_knots))
+
+    @property
+    def pulse_active(self) -> bool:
+        return self._n_knots > 0 and self._t < self._knots_t[self._n_knots - 1]
+
+    @property
+    def integrator_stats(self) -> dict[str, int]:
+        return {"steps": int(self._work[W_STEPS]), "rejected": int(self._work[W_REJECTS]),
+                "evaluations": int(self._work[W_EVALS]),
+                "linear_steps": int(self._linear_stats[0]),
+                "linear_refused": int(self._linear_stats[1])}
+
+    def set_vcm_voltage(self, volts: float) -> float:
+        """Command the VCM amplifier (held until changed). Returns the voltage the DAC produced."""
+        volts = require_finite("volts", volts)
+        p = self.params
+        dac_v = dac_bipolar(volts / p.vcm_amplifier_gain, p.vcm_dac_range_v, p.dac_bits)
+        self._vcm_v = dac_v * p.vcm_amplifier_gain
+        return self._vcm_v
+
+    def fire_pzt_pulse(self, amplitude_v: float, width_s: float) -> float:
+        """A trapezoidal PZT pulse starting now: rise pzt_edge_s, hold to width_s, fall pzt_edge_s.
+
+        Returns the amplitude the DAC and amplifier produce (0..150 V on the reference stage).
+        """
+        amplitude_v = require_finite("amplitude_v", amplitude_v)
+        width_s = require_finite("width_s", width_s)
+        p = self.params
+        edge = p.pzt_edge_s
+        if not edge <= width_s <= MAX_PULSE_WIDTH_S:
+            raise ValueError(f"width_s must be between the edge time {edge:g} s and "
+                             f"{MAX_PULSE_WIDTH_S:g} s, got {width_s:g}")
+        if self.pulse_active:
+            raise PulseBusyError(f"a PZT pulse is on until t = {self._knots_t[3]:.6f} s")
+        gain = p.pzt_amplifier_gain
+        volts = dac_unipolar(amplitude_v / gain, p.pzt_dac_range_v, p.dac_bits) * gain
+        t0 = self._t
+        self._knots_t[:] = (t0, t0 + edge, t0 + width_s, t0 + width_s + edge)
+        self._knots_v[:] = (0.0, volts, volts, 0.0)
+        self._n_knots = 4 if volts > 0.0 else 0
+        if volts > 0.0:
+            self.pulses_fired += 1
+        return volts
+
+    def advance(self, duration_s: float) -> None:
+        """Let the physics run for duration_s with the commands as they are."""
+        if not duration_s >= 0.0:
+            raise ValueError(f"duration_s must be >= 0, got {duration_s!r}")
+        t1 = self._t + duration_s
+        advance(self._x, self._t, t1, self._vcm_v, self._knots_t, self._knots_v, self._n_knots,
+                self._p, self._atol, self._rtol, self._work, self._scratch, self._phi,
+                self._gamma, self._ab, self._linear_stats)
+        self._t = t1
+
+    def read(self) -> Reading:
+        """The sensor and current monitor now."""
+        p = self.params
+        noise = p.sensor_noise_m * self._normal() if p.sensor_noise_m > 0.0 else 0.0
+        position, out_of_range = gap_sensor(float(self._x[X_TABLE]), noise, p.sensor_min_m,
+                                            p.sensor_max_m, p.sensor_resolution_m)
+        current = float(self._x[I_COIL])
+        if p.current_noise_a > 0.0:
+            current += p.current_noise_a * self._normal()
+        return Reading(self._t, position, quantize(current, p.current_resolution_a), out_of_range)
+
+    def _normal(self) -> float:
+        """One standard normal draw, from a block drawn ahead (a scalar draw costs 20x more)."""
+        if self._noise_next >= NOISE_BLOCK:
+            self._noise = self._rng.standard_normal(NOISE_BLOCK).tolist()
+            self._noise_next = 0
+        value = self._noise[self._noise_next]
+        self._noise_next += 1
+        return value
