@@ -29,7 +29,7 @@ def _print_json_or_table(result: dict[str, Any], as_json: bool, table: str) -> N
 def _bench_sim(args: argparse.Namespace) -> int:
     from sim.benchmark import run_benchmark
 
-    result = run_benchmark(radau=not args.no_reference)
+    result = run_benchmark(radau=not args.no_reference, lsoda_rtol=args.lsoda_rtol)
     lines = [
         f"pattern: {result['pattern']}",
         f"  simulated {result['sim_time_s']:.1f} s in {result['wall_time_s'] * 1e3:.1f} ms "
@@ -38,16 +38,58 @@ def _bench_sim(args: argparse.Namespace) -> int:
     if "lsoda" in result:
         ls = result["lsoda"]
         lines += [
-            f"  solve_ivp LSODA (rtol {ls['rtol']:g}, split at pulse edges): "
-            f"{ls['wall_time_s']:.2f} s, error {ls['error_vs_radau_nm']:.3f} nm vs Radau; "
-            f"ours {result['pattern_error_vs_radau_nm']:.3f} nm",
-            f"  speed-up over LSODA at the same accuracy: {result['speedup_over_lsoda']:.0f}x"
-            "  [issue: >= 20x]",
-            "accuracy against solve_ivp Radau (rtol 1e-10), table position:",
+            f"  solve_ivp LSODA (rtol {ls['rtol']:g}, atol {ls['atol']:g}, split at input "
+            f"corners): {ls['wall_time_s']:.2f} s; its end position differs from ours by "
+            f"{ls['pattern_difference_nm']:.3f} nm",
+            f"  speed-up over LSODA: {result['speedup_over_lsoda']:.0f}x  [issue: >= 20x]",
+            "accuracy against solve_ivp Radau (rtol 1e-10), table position:      ours      LSODA",
         ]
-        lines += [f"  {a['case']:<36} {a['error_nm']:8.4f} nm   (X = {a['table_position_um']:.4f} um)"
-                  for a in result["accuracy_vs_radau"]]
-        lines.append(f"  worst error {result['worst_error_nm']:.4f} nm  [issue: <= 1 nm]")
+        lines += [
+            f"  {a['case']:<36} {a['error_nm']:8.4f} nm {a['lsoda_error_nm']:8.4f} nm"
+            f"   (X = {a['table_position_um']:.4f} um)"
+            for a in result["accuracy_vs_radau"]
+        ]
+        lines.append(
+            f"  worst error: ours {result['worst_error_nm']:.4f} nm, LSODA "
+            f"{result['lsoda_worst_error_nm']:.4f} nm  [issue: <= 1 nm]"
+        )
+    _print_json_or_table(result, args.json, "\n".join(lines))
+    return 0
+
+
+class _UsageError(Exception):
+    """Bad input found after parsing (a plant file, a value): exit status 2, one line."""
+
+
+def _load_plant(path: str | None) -> Any:
+    from sim import ParameterError, StageParams
+
+    if path is None:
+        return StageParams.reference()
+    try:
+        return StageParams.from_toml(path)
+    except ParameterError as exc:
+        raise _UsageError(f"--plant {path}: {exc}") from None
+
+
+def _identify(args: argparse.Namespace) -> int:
+    from backend.control.identification import identify
+
+    params = _load_plant(args.plant)
+    result = identify(
+        params, seed=args.seed, current_noise_a=None if params.current_noise_a > 0 else 2e-3
+    )
+    lines = [
+        "VCM identification (paper Sec. VI.A): shaft alone, multisine voltage, RLS",
+        f"  {'parameter':<28} {'identified':>12} {'true':>12} {'error':>8}",
+    ]
+    for key, value in result["identified"].items():
+        lines.append(
+            f"  {key:<28} {value:12.6g} {result['true'][key]:12.6g} "
+            f"{100 * result['relative_error'][key]:7.3f}%"
+        )
+    worst = max(result["relative_error"].values())
+    lines.append(f"  worst relative error {100 * worst:.3f}%  [issue: <= 2%]")
     _print_json_or_table(result, args.json, "\n".join(lines))
     return 0
 
@@ -60,9 +102,24 @@ def build_parser() -> argparse.ArgumentParser:
     bench_sub = bench.add_subparsers(dest="what", required=True, parser_class=_Parser)
     b_sim = bench_sub.add_parser("sim", help="simulator speed and accuracy against scipy")
     b_sim.add_argument("--json", action="store_true", help="print one JSON object")
-    b_sim.add_argument("--no-reference", action="store_true",
-                       help="skip the scipy reference integrations (speed only)")
+    b_sim.add_argument(
+        "--no-reference",
+        action="store_true",
+        help="skip the scipy reference integrations (speed only)",
+    )
+    b_sim.add_argument(
+        "--lsoda-rtol",
+        type=float,
+        default=1e-6,
+        help="LSODA relative tolerance for the comparison (default 1e-6)",
+    )
     b_sim.set_defaults(run=_bench_sim)
+
+    ident = sub.add_parser("identify", help="identify the VCM parameters (paper Sec. VI.A)")
+    ident.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")
+    ident.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    ident.add_argument("--json", action="store_true", help="print one JSON object")
+    ident.set_defaults(run=_identify)
     return parser
 
 
@@ -70,6 +127,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.run(args))
+    except _UsageError as exc:
+        print(f"piezo-console: error: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("piezo-console: interrupted", file=sys.stderr)
         return 130

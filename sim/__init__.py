@@ -1,4 +1,4 @@
-"""The physics of the combined piezo-VCM stage of Liu & Wang: plant, electronics, simulated device."""
+"""The physics of the piezo-VCM stage of Liu & Wang: plant, electronics, simulated device."""
 
 from sim.params import ParameterError, StageParams
 from sim.physics import derivatives

@@ -7,6 +7,7 @@ solve_ivp` on `sim.derivatives`, split at every input corner, so both see identi
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -63,8 +64,9 @@ def pulse_pattern(params: StageParams) -> tuple[list[Command], int]:
     return sorted(cmds, key=lambda c: c.tick), 5000
 
 
-def run_stage(params: StageParams, commands: list[Command], ticks: int,
-              stage: SimStage | None = None) -> tuple[NDArray[np.float64], float]:
+def run_stage(
+    params: StageParams, commands: list[Command], ticks: int, stage: SimStage | None = None
+) -> tuple[NDArray[np.float64], float]:
     """Run the pattern on SimStage in 1 ms ticks; returns (true state at the end, wall seconds)."""
     stage = stage or SimStage(params, seed=0)
     by_tick: dict[int, list[Command]] = {}
@@ -82,8 +84,9 @@ def run_stage(params: StageParams, commands: list[Command], ticks: int,
     return stage.true_state, time.perf_counter() - start
 
 
-def _segments(params: StageParams, commands: list[Command], ticks: int
-              ) -> list[tuple[float, float, float, float, float]]:
+def _segments(
+    params: StageParams, commands: list[Command], ticks: int
+) -> list[tuple[float, float, float, float, float]]:
     """(t_start, t_end, v_vcm, v_pzt_start, v_pzt_end): inputs linear within each segment."""
     edge = params.pzt_edge_s
     gain_v, gain_p = params.vcm_amplifier_gain, params.pzt_amplifier_gain
@@ -112,11 +115,12 @@ def _segments(params: StageParams, commands: list[Command], ticks: int
         return 0.0
 
     times = sorted(corners)
-    return [(a, b, vcm_at(a), pzt_at(a), pzt_at(b)) for a, b in zip(times[:-1], times[1:])]
+    return [(a, b, vcm_at(a), pzt_at(a), pzt_at(b)) for a, b in itertools.pairwise(times)]
 
 
-def run_reference(params: StageParams, commands: list[Command], ticks: int, method: str,
-                  rtol: float, atol: float) -> tuple[NDArray[np.float64], float, int]:
+def run_reference(
+    params: StageParams, commands: list[Command], ticks: int, method: str, rtol: float, atol: float
+) -> tuple[NDArray[np.float64], float, int]:
     """solve_ivp on sim.derivatives, split at every input corner: (state, wall seconds, evals)."""
     x = np.zeros(STATE_SIZE)
     evals = 0
@@ -124,8 +128,14 @@ def run_reference(params: StageParams, commands: list[Command], ticks: int, meth
     for t_a, t_b, v_vcm, p_a, p_b in _segments(params, commands, ticks):
         slope = (p_b - p_a) / (t_b - t_a)
 
-        def f(t: float, y: NDArray[np.float64], t_a: float = t_a, p_a: float = p_a,
-              slope: float = slope, v_vcm: float = v_vcm) -> NDArray[np.float64]:
+        def f(
+            t: float,
+            y: NDArray[np.float64],
+            t_a: float = t_a,
+            p_a: float = p_a,
+            slope: float = slope,
+            v_vcm: float = v_vcm,
+        ) -> NDArray[np.float64]:
             return derivatives(y, v_vcm, p_a + slope * (t - t_a), params)
 
         sol = solve_ivp(f, (t_a, t_b), x, method=method, rtol=rtol, atol=atol)
@@ -142,10 +152,16 @@ def pulse_case(amplitude_v: float) -> tuple[list[Command], int]:
     return [Command(0, "vcm", hold), Command(50, "pzt", amplitude_v)], 100
 
 
-def run_benchmark(radau: bool = True) -> dict[str, Any]:
-    """All figures of the simulator benchmark, as one JSON-ready dict."""
+def run_benchmark(radau: bool = True, lsoda_rtol: float = 1e-8) -> dict[str, Any]:
+    """All figures of the simulator benchmark, as one JSON-ready dict.
+
+    Accuracy: table position against solve_ivp Radau (rtol 1e-10) on single pulses and on the
+    stick-slip move, for SimStage and for LSODA at `lsoda_rtol`. Speed: the 5 s pattern on
+    SimStage (median of 5) and on LSODA at that same tolerance, split at every input corner.
+    """
     params = StageParams.reference()
     run_stage(params, *pulse_case(10.0))  # compile or load the cache outside the timings
+    lsoda_atol = lsoda_rtol * 1e-5
 
     accuracy = []
     cases = [(f"pulse {a:g} V under 2.2 N", *pulse_case(a)) for a in (10.0, 30.0, 100.0)]
@@ -154,9 +170,16 @@ def run_benchmark(radau: bool = True) -> dict[str, Any]:
         for name, cmds, ticks in cases:
             ours, _ = run_stage(params, cmds, ticks)
             ref, ref_wall, _ = run_reference(params, cmds, ticks, "Radau", 1e-10, 1e-14)
-            accuracy.append({"case": name, "table_position_um": ref[X_TABLE] * 1e6,
-                             "error_nm": abs(ours[X_TABLE] - ref[X_TABLE]) * 1e9,
-                             "radau_wall_s": ref_wall})
+            lsoda, _, _ = run_reference(params, cmds, ticks, "LSODA", lsoda_rtol, lsoda_atol)
+            accuracy.append(
+                {
+                    "case": name,
+                    "table_position_um": ref[X_TABLE] * 1e6,
+                    "error_nm": abs(ours[X_TABLE] - ref[X_TABLE]) * 1e9,
+                    "lsoda_error_nm": abs(lsoda[X_TABLE] - ref[X_TABLE]) * 1e9,
+                    "radau_wall_s": ref_wall,
+                }
+            )
 
     cmds, ticks = pulse_pattern(params)
     walls = []
@@ -175,18 +198,18 @@ def run_benchmark(radau: bool = True) -> dict[str, Any]:
         "final_position_um": final[X_TABLE] * 1e6,
         "accuracy_vs_radau": accuracy,
         "worst_error_nm": max((a["error_nm"] for a in accuracy), default=None),
+        "lsoda_worst_error_nm": max((a["lsoda_error_nm"] for a in accuracy), default=None),
     }
-    # LSODA at the loosest tolerance that is as accurate as ours on the whole pattern.
     if radau:
-        ref, ref_wall, _ = run_reference(params, cmds, ticks, "Radau", 1e-10, 1e-14)
-        our_err = abs(final[X_TABLE] - ref[X_TABLE]) * 1e9
-        result["pattern_error_vs_radau_nm"] = our_err
-        for rtol in (1e-6, 1e-7, 1e-8, 1e-9, 1e-10):
-            lsoda, lsoda_wall, nfev = run_reference(params, cmds, ticks, "LSODA", rtol, rtol * 1e-4)
-            lsoda_err = abs(lsoda[X_TABLE] - ref[X_TABLE]) * 1e9
-            if lsoda_err <= max(our_err, 0.01) or rtol == 1e-10:
-                break
-        result["lsoda"] = {"rtol": rtol, "wall_time_s": lsoda_wall, "evaluations": nfev,
-                           "error_vs_radau_nm": lsoda_err}
+        lsoda, lsoda_wall, nfev = run_reference(
+            params, cmds, ticks, "LSODA", lsoda_rtol, lsoda_atol
+        )
+        result["lsoda"] = {
+            "rtol": lsoda_rtol,
+            "atol": lsoda_atol,
+            "wall_time_s": lsoda_wall,
+            "evaluations": nfev,
+            "pattern_difference_nm": abs(lsoda[X_TABLE] - final[X_TABLE]) * 1e9,
+        }
         result["speedup_over_lsoda"] = lsoda_wall / wall
     return result

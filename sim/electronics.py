@@ -28,8 +28,9 @@ def quantize(value: float, step: float) -> float:
     return round(value / step) * step
 
 
-def gap_sensor(position_m: float, noise_m: float, low_m: float, high_m: float,
-               resolution_m: float) -> tuple[float, bool]:
+def gap_sensor(
+    position_m: float, noise_m: float, low_m: float, high_m: float, resolution_m: float
+) -> tuple[float, bool]:
     """The capacitance sensor: noisy position, saturated at the range ends, then quantized.
 
     Returns (reading_m, out_of_range).

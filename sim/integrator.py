@@ -59,8 +59,9 @@ _FAC_MAX, _FAC_MIN = 5.0, 0.2  # largest growth, largest shrink of a step
 
 
 @njit(cache=True, nogil=True)
-def pzt_voltage(t: float, knots_t: NDArray[np.float64], knots_v: NDArray[np.float64],
-                n_knots: int) -> float:
+def pzt_voltage(
+    t: float, knots_t: NDArray[np.float64], knots_v: NDArray[np.float64], n_knots: int
+) -> float:
     """The piecewise-linear PZT amplifier output at time t; zero outside the knots."""
     if n_knots < 2 or t <= knots_t[0] or t >= knots_t[n_knots - 1]:
         return 0.0
@@ -73,9 +74,16 @@ def pzt_voltage(t: float, knots_t: NDArray[np.float64], knots_v: NDArray[np.floa
 
 
 @njit(cache=True, nogil=True)
-def _eval(t: float, y: NDArray[np.float64], v_cmd: float, knots_t: NDArray[np.float64],
-          knots_v: NDArray[np.float64], n_knots: int, p: NDArray[np.float64],
-          out: NDArray[np.float64]) -> None:
+def _eval(
+    t: float,
+    y: NDArray[np.float64],
+    v_cmd: float,
+    knots_t: NDArray[np.float64],
+    knots_v: NDArray[np.float64],
+    n_knots: int,
+    p: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> None:
     v_vcm = vcm_amplifier_output(y, v_cmd, p)
     rhs(y, v_vcm, pzt_voltage(t, knots_t, knots_v, n_knots), p, out)
 
@@ -89,10 +97,20 @@ def _next_stop(t: float, t_end: float, knots_t: NDArray[np.float64], n_knots: in
 
 
 @njit(cache=True, nogil=True)
-def integrate(x: NDArray[np.float64], t0: float, t1: float, v_cmd: float,
-              knots_t: NDArray[np.float64], knots_v: NDArray[np.float64], n_knots: int,
-              p: NDArray[np.float64], atol: NDArray[np.float64], rtol: float,
-              work: NDArray[np.float64], k: NDArray[np.float64]) -> None:
+def integrate(
+    x: NDArray[np.float64],
+    t0: float,
+    t1: float,
+    v_cmd: float,
+    knots_t: NDArray[np.float64],
+    knots_v: NDArray[np.float64],
+    n_knots: int,
+    p: NDArray[np.float64],
+    atol: NDArray[np.float64],
+    rtol: float,
+    work: NDArray[np.float64],
+    k: NDArray[np.float64],
+) -> None:
     """Advance x in place from t0 to t1 at VCM amplifier input v_cmd and the given PZT waveform.
 
     `work` carries the step size and statistics between calls; `k` is scratch of shape (10, 6).
@@ -127,23 +145,25 @@ def integrate(x: NDArray[np.float64], t0: float, t1: float, v_cmd: float,
             ys[i] = x[i] + h * (_A51 * k1[i] + _A52 * k2[i] + _A53 * k3[i] + _A54 * k4[i])
         _eval(t + _C5 * h, ys, v_cmd, knots_t, knots_v, n_knots, p, k5)
         for i in range(n):
-            ys[i] = x[i] + h * (_A61 * k1[i] + _A62 * k2[i] + _A63 * k3[i] + _A64 * k4[i]
-                                + _A65 * k5[i])
+            ys[i] = x[i] + h * (
+                _A61 * k1[i] + _A62 * k2[i] + _A63 * k3[i] + _A64 * k4[i] + _A65 * k5[i]
+            )
         t_new = t_stop if last else t + h
         _eval(t_new, ys, v_cmd, knots_t, knots_v, n_knots, p, k6)
         for i in range(n):
-            y_new[i] = x[i] + h * (_A71 * k1[i] + _A73 * k3[i] + _A74 * k4[i] + _A75 * k5[i]
-                                   + _A76 * k6[i])
+            y_new[i] = x[i] + h * (
+                _A71 * k1[i] + _A73 * k3[i] + _A74 * k4[i] + _A75 * k5[i] + _A76 * k6[i]
+            )
         _eval(t_new, y_new, v_cmd, knots_t, knots_v, n_knots, p, k7)
         work[W_EVALS] += 6
         err = 0.0
         for i in range(n):
-            e = h * (_E1 * k1[i] + _E3 * k3[i] + _E4 * k4[i] + _E5 * k5[i] + _E6 * k6[i]
-                     + _E7 * k7[i])
+            e = h * (
+                _E1 * k1[i] + _E3 * k3[i] + _E4 * k4[i] + _E5 * k5[i] + _E6 * k6[i] + _E7 * k7[i]
+            )
             scale = atol[i] + rtol * max(abs(x[i]), abs(y_new[i]))
             r = abs(e) / scale
-            if r > err:
-                err = r
+            err = max(err, r)
         fac11 = err**_EXPO1 if err > 0.0 else 0.0
         if err <= 1.0:
             fac = fac11 / err_old**_BETA
@@ -177,8 +197,9 @@ LINEAR_LEVELS = 7
 TIGHT_LEVELS = 2  # levels short enough for the tight elastic check (under ~1/4 period)
 
 
-def linear_propagators(params: StageParams) -> tuple[NDArray[np.float64], NDArray[np.float64],
-                                                      NDArray[np.float64]]:
+def linear_propagators(
+    params: StageParams,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Phi, Gamma (zero-order hold) and A|B rows for the presliding model at each step level."""
     a, b = presliding_model(params)
     phi = np.zeros((LINEAR_LEVELS, STATE_SIZE, STATE_SIZE))
@@ -202,9 +223,18 @@ def _accel(x: NDArray[np.float64], u_vcm: float, u_pzt: float, ab: NDArray[np.fl
 
 
 @njit(cache=True, nogil=True)
-def _try_linear(x: NDArray[np.float64], y: NDArray[np.float64], level: int, u_vcm: float,
-                u_pzt: float, phi: NDArray[np.float64], gamma: NDArray[np.float64],
-                ab: NDArray[np.float64], z_limit: float, i_limit: float) -> bool:
+def _try_linear(
+    x: NDArray[np.float64],
+    y: NDArray[np.float64],
+    level: int,
+    u_vcm: float,
+    u_pzt: float,
+    phi: NDArray[np.float64],
+    gamma: NDArray[np.float64],
+    ab: NDArray[np.float64],
+    z_limit: float,
+    i_limit: float,
+) -> bool:
     """y = exact step of x; True if the friction provably stayed elastic during it."""
     h = LINEAR_BASE_STEP_S * 2**level
     for i in range(STATE_SIZE):
@@ -228,11 +258,24 @@ def _try_linear(x: NDArray[np.float64], y: NDArray[np.float64], level: int, u_vc
 
 
 @njit(cache=True, nogil=True)
-def advance(x: NDArray[np.float64], t0: float, t1: float, v_cmd: float,
-            knots_t: NDArray[np.float64], knots_v: NDArray[np.float64], n_knots: int,
-            p: NDArray[np.float64], atol: NDArray[np.float64], rtol: float,
-            work: NDArray[np.float64], k: NDArray[np.float64], phi: NDArray[np.float64],
-            gamma: NDArray[np.float64], ab: NDArray[np.float64], stats: NDArray[np.int64]) -> None:
+def advance(
+    x: NDArray[np.float64],
+    t0: float,
+    t1: float,
+    v_cmd: float,
+    knots_t: NDArray[np.float64],
+    knots_v: NDArray[np.float64],
+    n_knots: int,
+    p: NDArray[np.float64],
+    atol: NDArray[np.float64],
+    rtol: float,
+    work: NDArray[np.float64],
+    k: NDArray[np.float64],
+    phi: NDArray[np.float64],
+    gamma: NDArray[np.float64],
+    ab: NDArray[np.float64],
+    stats: NDArray[np.int64],
+) -> None:
     """Advance x in place from t0 to t1: exact linear steps where valid, Dormand-Prince elsewhere.
 
     stats counts [linear steps, linear attempts refused]; `work` and `k` are as for `integrate`.
@@ -281,7 +324,8 @@ def advance(x: NDArray[np.float64], t0: float, t1: float, v_cmd: float,
                     # the linear step is refused again, so a slide is not chopped into bits.
                     window = min(rem, h * 2**refusals)
                     t_next = t_seg if window >= rem - eps else t + window
-                    integrate(x, t, t_next, v_cmd, knots_t, knots_v, n_knots, p, atol, rtol,
-                              work, k)
+                    integrate(
+                        x, t, t_next, v_cmd, knots_t, knots_v, n_knots, p, atol, rtol, work, k
+                    )
                     t = t_next
                     refusals = min(refusals + 1, 4)

@@ -68,8 +68,13 @@ def friction_rates(v: float, z: float, p: NDArray[np.float64]) -> tuple[float, f
 
 
 @njit(cache=True, nogil=True)
-def rhs(x: NDArray[np.float64], v_vcm: float, v_pzt: float, p: NDArray[np.float64],
-        out: NDArray[np.float64]) -> None:
+def rhs(
+    x: NDArray[np.float64],
+    v_vcm: float,
+    v_pzt: float,
+    p: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> None:
     """dx/dt into `out`, at amplifier output voltages v_vcm (coil) and v_pzt (stack)."""
     xi_dot = x[XI_DOT]
     table_dot = x[X_DOT]
@@ -89,7 +94,7 @@ def rhs(x: NDArray[np.float64], v_vcm: float, v_pzt: float, p: NDArray[np.float6
 
 @njit(cache=True, nogil=True)
 def vcm_amplifier_output(x: NDArray[np.float64], v_in: float, p: NDArray[np.float64]) -> float:
-    """The voltage amplifier's output: its input, saturated, and folded back at the current limit."""
+    """The voltage amplifier output: its input, saturated, and folded back at the current limit."""
     v_lim = p[P_VLIM]
     v = min(max(v_in, -v_lim), v_lim)
     current = x[I_COIL]
@@ -101,7 +106,9 @@ def vcm_amplifier_output(x: NDArray[np.float64], v_in: float, p: NDArray[np.floa
     return v
 
 
-def derivatives(x: ArrayLike, v_vcm: float, v_pzt: float, params: StageParams) -> NDArray[np.float64]:
+def derivatives(
+    x: ArrayLike, v_vcm: float, v_pzt: float, params: StageParams
+) -> NDArray[np.float64]:
     """dx/dt of the state x = (xi, xi_dot, X, X_dot, z, I) at fixed amplifier output voltages."""
     state = np.asarray(x, dtype=np.float64)
     if state.shape != (STATE_SIZE,):

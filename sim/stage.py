@@ -46,15 +46,26 @@ class Reading(NamedTuple):
 
 
 class SimStage:
-    """The simulated stage. `params` defaults to the reference stage; `seed` fixes sensor noise."""
+    """The simulated stage. `params` defaults to the reference stage; `seed` fixes sensor noise.
 
-    def __init__(self, params: StageParams | None = None, seed: int = 0, *,
-                 atol: NDArray[np.float64] | None = None, rtol: float | None = None) -> None:
+    The stage starts at rest at the reference origin (or at `initial_position_m`)."""
+
+    def __init__(
+        self,
+        params: StageParams | None = None,
+        seed: int = 0,
+        *,
+        initial_position_m: float = 0.0,
+        atol: NDArray[np.float64] | None = None,
+        rtol: float | None = None,
+    ) -> None:
         self.params = params if params is not None else StageParams.reference()
         self._p = self.params.vector
         self._atol = np.array(DEFAULT_ATOL if atol is None else atol, dtype=np.float64)
         self._rtol = DEFAULT_RTOL if rtol is None else float(rtol)
         self._x = np.zeros(STATE_SIZE)
+        # At rest at initial_position_m: shaft and table together, PZT spring relaxed.
+        self._x[0] = self._x[X_TABLE] = require_finite("initial_position_m", initial_position_m)
         self._t = 0.0
         self._rng = np.random.default_rng(seed)
         self._noise: list[float] = []
@@ -97,10 +108,13 @@ class SimStage:
 
     @property
     def integrator_stats(self) -> dict[str, int]:
-        return {"steps": int(self._work[W_STEPS]), "rejected": int(self._work[W_REJECTS]),
-                "evaluations": int(self._work[W_EVALS]),
-                "linear_steps": int(self._linear_stats[0]),
-                "linear_refused": int(self._linear_stats[1])}
+        return {
+            "steps": int(self._work[W_STEPS]),
+            "rejected": int(self._work[W_REJECTS]),
+            "evaluations": int(self._work[W_EVALS]),
+            "linear_steps": int(self._linear_stats[0]),
+            "linear_refused": int(self._linear_stats[1]),
+        }
 
     def set_vcm_voltage(self, volts: float) -> float:
         """Command the VCM amplifier (held until changed). Returns the voltage the DAC produced."""
@@ -120,8 +134,10 @@ class SimStage:
         p = self.params
         edge = p.pzt_edge_s
         if not edge <= width_s <= MAX_PULSE_WIDTH_S:
-            raise ValueError(f"width_s must be between the edge time {edge:g} s and "
-                             f"{MAX_PULSE_WIDTH_S:g} s, got {width_s:g}")
+            raise ValueError(
+                f"width_s must be between the edge time {edge:g} s and "
+                f"{MAX_PULSE_WIDTH_S:g} s, got {width_s:g}"
+            )
         if self.pulse_active:
             raise PulseBusyError(f"a PZT pulse is on until t = {self._knots_t[3]:.6f} s")
         gain = p.pzt_amplifier_gain
@@ -139,17 +155,33 @@ class SimStage:
         if not duration_s >= 0.0:
             raise ValueError(f"duration_s must be >= 0, got {duration_s!r}")
         t1 = self._t + duration_s
-        advance(self._x, self._t, t1, self._vcm_v, self._knots_t, self._knots_v, self._n_knots,
-                self._p, self._atol, self._rtol, self._work, self._scratch, self._phi,
-                self._gamma, self._ab, self._linear_stats)
+        advance(
+            self._x,
+            self._t,
+            t1,
+            self._vcm_v,
+            self._knots_t,
+            self._knots_v,
+            self._n_knots,
+            self._p,
+            self._atol,
+            self._rtol,
+            self._work,
+            self._scratch,
+            self._phi,
+            self._gamma,
+            self._ab,
+            self._linear_stats,
+        )
         self._t = t1
 
     def read(self) -> Reading:
         """The sensor and current monitor now."""
         p = self.params
         noise = p.sensor_noise_m * self._normal() if p.sensor_noise_m > 0.0 else 0.0
-        position, out_of_range = gap_sensor(float(self._x[X_TABLE]), noise, p.sensor_min_m,
-                                            p.sensor_max_m, p.sensor_resolution_m)
+        position, out_of_range = gap_sensor(
+            float(self._x[X_TABLE]), noise, p.sensor_min_m, p.sensor_max_m, p.sensor_resolution_m
+        )
         current = float(self._x[I_COIL])
         if p.current_noise_a > 0.0:
             current += p.current_noise_a * self._normal()

@@ -1,0 +1,1 @@
+"""Control laws of the console: pure functions of measurements, commands and time."""

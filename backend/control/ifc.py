@@ -1,0 +1,188 @@
+"""Impact force control of the PZT for the last micrometres (paper Sec. IV.B; spec/control.md).
+
+The VCM holds a constant thrust toward the target, below kinetic friction: the table rests in a
+presliding state, and each PZT impact makes it slip a little in the thrust's direction. Each PZT
+period the controller may fire one pulse, sized by a step model step = k (V - V0)^1.5 whose gain k
+is identified online, per direction, from each pulse's measured step.
+
+Near the target the table is positioned by trimming the thrust: while the friction stays elastic
+the table moves by dF / sigma0, smoothly and with the DAC's resolution (about 0.2 nm). The trim
+also takes back an overshoot; an overshoot beyond its reach reverses the thrust and repeats the
+approach from the other side.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from backend.control.model import NominalModel
+
+SETTLE, DECIDE, AFTER_PULSE, LOCKED = 0, 1, 2, 3
+
+
+@dataclass(frozen=True, slots=True)
+class IfcTuning:
+    pzt_period_ticks: int  # VCM ticks (1 ms) between pulse decisions
+    pulse_width_s: float
+    hold_thrust_fraction: float  # hold thrust over the estimated Coulomb friction
+    trim_limit_fraction: float  # largest trimmed thrust over the estimated Coulomb friction
+    aim_fraction: float  # wanted step over the remaining error
+    aim_beyond_m: float  # plus this much past the target (the trim takes it back)
+    threshold_v: float  # V0 of the step model
+    step_gain_m: float  # initial k of the step model (m / V^1.5)
+    settle_ticks: int  # after a thrust change
+    forcing_time_constant_s: float  # coil current rise with voltage forcing (L/R: none)
+    trim_gain: float  # fraction of the elastic correction applied per trim
+    lock_tolerance_m: float  # averaged error at which the table is in position
+    average_ticks: int
+
+
+class ImpactForceController:
+    """Per 1 ms tick: VCM voltage and, at most once per PZT period, a pulse amplitude."""
+
+    __slots__ = (
+        "_avg",
+        "_avg_i",
+        "_coulomb_n",
+        "_force_n",
+        "_k",
+        "_lead_gain",
+        "_model",
+        "_phase",
+        "_pulse_v",
+        "_ticks",
+        "_tune",
+        "_v_filt",
+        "_y_before",
+        "direction",
+        "force_n",
+        "pulse_amplitude_v",
+        "pulses",
+        "vcm_voltage_v",
+    )
+
+    def __init__(self, model: NominalModel, tuning: IfcTuning) -> None:
+        self._model = model
+        self._tune = tuning
+        self._k = [tuning.step_gain_m, tuning.step_gain_m]  # forward, backward
+        self._avg = [0.0] * tuning.average_ticks
+        self._avg_i = 0
+        self._coulomb_n = model.coulomb_friction_n
+        tau_l = model.coil_time_constant_s
+        self._lead_gain = max(tau_l / tuning.forcing_time_constant_s, 1.0)
+        self._phase = SETTLE
+        self._ticks = 0
+        self._v_filt = 0.0
+        self._y_before = 0.0
+        self._pulse_v = 0.0
+        self._force_n = 0.0
+        self.force_n = 0.0
+        self.direction = 1.0
+        self.vcm_voltage_v = 0.0
+        self.pulse_amplitude_v = 0.0
+        self.pulses = 0
+
+    @property
+    def locked(self) -> bool:
+        return self._phase == LOCKED
+
+    def set_friction_estimate(self, coulomb_n: float) -> None:
+        self._coulomb_n = coulomb_n
+
+    def start(self, target_m: float, position_m: float, vcm_voltage_v: float) -> None:
+        """Enter the precision state at standstill, with the VCM at vcm_voltage_v."""
+        self.direction = 1.0 if target_m >= position_m else -1.0
+        self._v_filt = vcm_voltage_v
+        for i in range(len(self._avg)):
+            self._avg[i] = position_m
+        self._set_force(self.direction * self._tune.hold_thrust_fraction * self._coulomb_n)
+
+    def _set_force(self, force_n: float) -> None:
+        limit = self._tune.trim_limit_fraction * self._coulomb_n
+        self._force_n = min(max(force_n, -limit), limit)
+        self.force_n = self._force_n
+        self._phase = SETTLE
+        self._ticks = 0
+
+    def _average(self) -> float:
+        return sum(self._avg) / len(self._avg)
+
+    def update(self, target_m: float, position_m: float) -> None:
+        """One 1 ms tick; sets vcm_voltage_v and pulse_amplitude_v (0 for no pulse)."""
+        tune = self._tune
+        self._avg[self._avg_i] = position_m
+        self._avg_i = (self._avg_i + 1) % len(self._avg)
+        self.pulse_amplitude_v = 0.0
+        self._ticks += 1
+        if self._phase == SETTLE and self._ticks >= tune.settle_ticks:
+            self._phase = DECIDE
+        elif self._phase == AFTER_PULSE and self._ticks >= tune.pzt_period_ticks:
+            self._learn(self.direction * (self._average() - self._y_before))
+            self._phase = DECIDE
+        elif self._phase == LOCKED:
+            error = target_m - self._average()
+            if abs(error) > 2.0 * tune.lock_tolerance_m:
+                self._phase = DECIDE
+        if self._phase == DECIDE:
+            self._decide(target_m)
+        self._drive_vcm()
+
+    def _decide(self, target_m: float) -> None:
+        tune = self._tune
+        y = self._average()
+        error = target_m - y
+        if abs(error) <= tune.lock_tolerance_m:
+            self._phase = LOCKED
+            return
+        sigma0 = self._model.bristle_stiffness_n_per_m
+        limit = tune.trim_limit_fraction * self._coulomb_n
+        trimmed = self._force_n + tune.trim_gain * sigma0 * error
+        hold = self.direction * tune.hold_thrust_fraction * self._coulomb_n
+        ahead = error * self.direction > 0.0
+        if -limit <= trimmed <= limit and (not ahead or trimmed * self.direction <= limit):
+            self._set_force(trimmed)
+            return
+        if not ahead:
+            # Past the target by more than the trim can take back: approach from the other side.
+            self.direction = -self.direction
+            self._set_force(self.direction * tune.hold_thrust_fraction * self._coulomb_n)
+            return
+        if abs(self._force_n - hold) > 0.05 * abs(hold):
+            self._set_force(hold)  # restore the presliding thrust before an impact
+            return
+        wanted = tune.aim_fraction * abs(error) + tune.aim_beyond_m
+        self._fire(wanted, y)
+
+    def _fire(self, wanted_m: float, y_m: float) -> None:
+        tune = self._tune
+        k = self._k[0 if self.direction > 0 else 1]
+        volts = tune.threshold_v + (wanted_m / k) ** (2.0 / 3.0)
+        volts = min(volts, self._model.pzt_voltage_max_v)
+        self._pulse_v = volts
+        self.pulse_amplitude_v = volts
+        self._y_before = y_m
+        self.pulses += 1
+        self._phase = AFTER_PULSE
+        self._ticks = 0
+
+    def _learn(self, step_m: float) -> None:
+        """Update the step model's gain from the measured step of the last pulse."""
+        tune = self._tune
+        i = 0 if self.direction > 0 else 1
+        drive = max(self._pulse_v - tune.threshold_v, 1.0) ** 1.5
+        if step_m > 30e-9:
+            measured = step_m / drive
+            ratio = min(max(measured / self._k[i], 0.25), 4.0)
+            self._k[i] *= ratio**0.7
+        elif self._pulse_v < self._model.pzt_voltage_max_v:
+            self._k[i] *= 0.6  # barely moved: the model overestimates; drive harder next time
+
+    def _drive_vcm(self) -> None:
+        """Voltage for the commanded force, with forcing that speeds up the coil current."""
+        v_target = self._model.volts_for_force(self._force_n)
+        self._v_filt += (v_target - self._v_filt) * min(
+            1e-3 / self._tune.forcing_time_constant_s, 1.0
+        )
+        v = self._v_filt + self._lead_gain * (v_target - self._v_filt)
+        v_max = self._model.vcm_voltage_limit_v
+        self.vcm_voltage_v = min(max(v, -v_max), v_max)

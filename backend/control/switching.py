@@ -1,0 +1,219 @@
+"""The switching controller of the paper (Fig. 5-6, eq. 7-8): IVSC on the VCM for long moves,
+IFC on the PZT for the last micrometres, forward and backward.
+
+Pure: `tick(position_m, current_a)` once per 1 ms sample with what the hardware gives, and the
+commands come back as attributes (no allocation per tick). Modes:
+- rough: IVSC while |r - y| >= eps or the table still moves;
+- precision: IFC once |r - y| < eps at standstill (paper: eps = 10 um);
+- holding: in position; re-entered precision (or rough) when disturbed beyond tolerance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from backend.control.estimator import RigidObserver
+from backend.control.ifc import IfcTuning, ImpactForceController
+from backend.control.ivsc import Ivsc
+from backend.control.model import NominalModel
+from backend.control.profile import Profile, QuinticProfile, TriplePoleProfile
+
+IDLE, ROUGH, PRECISION, HOLDING = "idle", "rough", "precision", "holding"
+DT_S = 1e-3
+
+
+@dataclass(frozen=True, slots=True)
+class SwitchingTuning:
+    name: str
+    pole_rad_s: float
+    switching_gain_v: float
+    boundary_layer: float
+    observer_bandwidth_rad_s: float
+    switch_error_m: float  # eps of eq. 8
+    profile: str  # "triple-pole" (paper: reference = its closed loop) or "quintic"
+    profile_pole_rad_s: float
+    max_speed_m_s: float
+    max_accel_m_s2: float
+    standstill_m_per_s: float
+    standstill_ticks: int
+    ifc: IfcTuning
+
+
+class SwitchingController:
+    __slots__ = (
+        "_friction_n",
+        "_friction_w",
+        "_ifc",
+        "_ivsc",
+        "_model",
+        "_observer",
+        "_profile",
+        "_still",
+        "_t_move",
+        "_tune",
+        "mode",
+        "pulse_amplitude_v",
+        "pulse_width_s",
+        "target_m",
+        "vcm_voltage_v",
+    )
+
+    def __init__(self, tuning: SwitchingTuning, model: NominalModel | None = None) -> None:
+        self._model = model or NominalModel.reference()
+        self._tune = tuning
+        m = self._model
+        self._observer = RigidObserver(
+            m.total_mass_kg,
+            m.damping_ns_per_m,
+            m.force_constant_n_per_a,
+            DT_S,
+            tuning.observer_bandwidth_rad_s,
+        )
+        self._ivsc = Ivsc(
+            m,
+            tuning.pole_rad_s,
+            tuning.switching_gain_v,
+            tuning.boundary_layer,
+            DT_S,
+            tuning.ifc.forcing_time_constant_s,
+        )
+        self._ifc = ImpactForceController(m, tuning.ifc)
+        self._friction_n = m.coulomb_friction_n
+        self._friction_w = 0.0
+        self._still = 0
+        self._profile: Profile = QuinticProfile(0.0, 0.0, 1.0, 1.0, 0.0)
+        self._t_move = 0.0
+        self.mode = IDLE
+        self.target_m = 0.0
+        self.vcm_voltage_v = 0.0
+        self.pulse_amplitude_v = 0.0
+        self.pulse_width_s = tuning.ifc.pulse_width_s
+
+    @property
+    def tuning(self) -> SwitchingTuning:
+        return self._tune
+
+    @property
+    def u_eq_v(self) -> float:
+        return self._ivsc.u_eq if self.mode == ROUGH else 0.0
+
+    @property
+    def delta_u_v(self) -> float:
+        return self._ivsc.delta_u if self.mode == ROUGH else 0.0
+
+    @property
+    def velocity_m_per_s(self) -> float:
+        return self._observer.velocity
+
+    @property
+    def friction_estimate_n(self) -> float:
+        return self._friction_n
+
+    @property
+    def pulses(self) -> int:
+        return self._ifc.pulses
+
+    def reset(self, position_m: float) -> None:
+        self._observer.reset(position_m)
+        self.mode = IDLE
+        self.target_m = position_m
+        self.vcm_voltage_v = 0.0
+        self.pulse_amplitude_v = 0.0
+
+    def set_target(self, target_m: float, position_m: float, current_a: float) -> None:
+        """A new target: rough if far or moving, else straight to precision."""
+        self.target_m = target_m
+        if (
+            abs(target_m - position_m) < self._tune.switch_error_m
+            and self._still >= self._tune.standstill_ticks
+        ):
+            self._enter_precision(position_m)
+        else:
+            self._enter_rough(current_a)
+
+    def _enter_rough(self, current_a: float) -> None:
+        obs = self._observer
+        tune = self._tune
+        if tune.profile == "triple-pole":
+            self._profile = TriplePoleProfile(obs.position, self.target_m, tune.profile_pole_rad_s)
+        else:
+            self._profile = QuinticProfile(
+                obs.position, self.target_m, tune.max_speed_m_s, tune.max_accel_m_s2, 0.02
+            )
+        self._t_move = 0.0
+        self._ivsc.start(
+            0.0,
+            obs.velocity,
+            obs.acceleration(current_a),
+            1.0 if self.target_m >= obs.position else -1.0,
+            current_a,
+        )
+        self.mode = ROUGH
+
+    def _enter_precision(self, position_m: float) -> None:
+        self._ifc.set_friction_estimate(self._friction_n)
+        self._ifc.start(self.target_m, position_m, self.vcm_voltage_v)
+        self.mode = PRECISION
+
+    def tick(self, position_m: float, current_a: float) -> None:
+        """One 1 ms sample: update the estimate, then the commands of the active law."""
+        obs = self._observer
+        obs.update(position_m, current_a)
+        tune = self._tune
+        v = obs.velocity
+        self._still = self._still + 1 if abs(v) < tune.standstill_m_per_s else 0
+        self.pulse_amplitude_v = 0.0
+        mode = self.mode
+        if mode == ROUGH:
+            self._learn_friction(v, current_a)
+            error = self.target_m - position_m
+            if abs(error) < tune.switch_error_m and self._still >= tune.standstill_ticks:
+                self._enter_precision(position_m)
+            else:
+                prof = self._profile
+                prof.sample(self._t_move)
+                self._t_move += DT_S
+                self.vcm_voltage_v = self._ivsc.update(
+                    prof.r,
+                    prof.v,
+                    prof.a,
+                    prof.j,
+                    obs.position,
+                    v,
+                    self._acceleration(v, current_a),
+                )
+                return
+        if self.mode in (PRECISION, HOLDING):
+            ifc = self._ifc
+            ifc.update(self.target_m, position_m)
+            self.vcm_voltage_v = ifc.vcm_voltage_v
+            self.pulse_amplitude_v = ifc.pulse_amplitude_v
+            self.mode = HOLDING if ifc.locked else PRECISION
+            if abs(self.target_m - position_m) >= 2.0 * tune.switch_error_m:
+                self._enter_rough(current_a)  # disturbed far away: start over
+
+    def _acceleration(self, v: float, current_a: float) -> float:
+        """Table acceleration from the measured current and the friction model: the observer's
+        disturbance lags a breakaway by tens of milliseconds, the model does not."""
+        m = self._model
+        if abs(v) < 0.2 * m.stribeck_velocity_m_per_s:
+            return 0.0
+        friction = (
+            (1.0 if v > 0.0 else -1.0)
+            * self._friction_n
+            * m.stribeck(abs(v))
+            / m.coulomb_friction_n
+        )
+        return (
+            m.force_constant_n_per_a * current_a - m.damping_ns_per_m * v - friction
+        ) / m.total_mass_kg
+
+    def _learn_friction(self, v: float, current_a: float) -> None:
+        """Coulomb friction from the observer's disturbance while sliding steadily."""
+        m = self._model
+        if abs(v) < 10.0 * m.stribeck_velocity_m_per_s * 0.3:
+            return
+        sliding = -self._observer.disturbance * m.total_mass_kg * (1.0 if v > 0 else -1.0)
+        if 0.2 * m.coulomb_friction_n < sliding < 3.0 * m.coulomb_friction_n:
+            self._friction_w = min(self._friction_w + 1.0, 50.0)
+            self._friction_n += (sliding - self._friction_n) / self._friction_w

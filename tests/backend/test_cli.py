@@ -1,0 +1,80 @@
+"""The command line as a user runs it: a real process, its exit status, stdout and stderr."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+
+def run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "backend.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+
+
+def test_identify_json_recovers_table_1_within_2_percent() -> None:
+    done = run("identify", "--json")
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    assert set(result["identified"]) == {
+        "shaft_mass_kg",
+        "vcm_damping_ns_per_m",
+        "coil_inductance_h",
+        "coil_resistance_ohm",
+        "force_constant_n_per_a",
+        "back_emf_constant_vs_per_m",
+    }
+    assert max(result["relative_error"].values()) < 0.02
+
+
+def test_identify_on_a_changed_plant_file(tmp_path: Path) -> None:
+    plant = tmp_path / "plant.toml"
+    plant.write_text("coil_resistance_ohm = 4.2\nshaft_mass_kg = 0.07\n")
+    result = json.loads(run("identify", "--plant", str(plant), "--json").stdout)
+    assert result["identified"]["coil_resistance_ohm"] == pytest.approx(4.2, rel=0.02)
+    assert result["identified"]["shaft_mass_kg"] == pytest.approx(0.07, rel=0.02)
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("table_mass_kg = -1\n", "table_mass_kg"),
+        ("no_such_key = 1\n", "no_such_key"),
+        ("coulomb_friction_n = 'a lot'\n", "coulomb_friction_n"),
+    ],
+)
+def test_bad_plant_file_exits_2_with_one_line_naming_the_key(
+    tmp_path: Path, text: str, key: str
+) -> None:
+    plant = tmp_path / "plant.toml"
+    plant.write_text(text)
+    done = run("identify", "--plant", str(plant))
+    assert done.returncode == 2
+    assert done.stdout == ""
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0]
+
+
+def test_unknown_command_exits_2_with_one_line() -> None:
+    done = run("launch-rockets")
+    assert done.returncode == 2
+    assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_bench_sim_speed_only_prints_figures() -> None:
+    done = run("bench", "sim", "--no-reference", "--json")
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    assert result["sim_time_s"] == 5.0
+    assert result["real_time_factor"] > 5  # the figure itself is the benchmark's, not a test's
+    # The pattern goes ~440 um out and ~340 um back and ends between the two holds.
+    assert 100 < result["final_position_um"] < 250
+    assert result["integrator"]["linear_steps"] > 0
