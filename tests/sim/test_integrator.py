@@ -1,0 +1,141 @@
+"""The compiled integrator against scipy's Radau on sim.derivatives with identical inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sim import SimStage, StageParams
+from sim.benchmark import Command, pulse_case, run_reference, run_stage, stick_slip_move
+from sim.integrator import (
+    DEFAULT_ATOL,
+    DEFAULT_RTOL,
+    integrate,
+    linear_propagators,
+    new_work,
+    pzt_voltage,
+)
+
+X_TABLE = 2
+
+
+def radau(params: StageParams, commands: list[Command], ticks: int) -> np.ndarray:
+    state, _, _ = run_reference(params, commands, ticks, "Radau", 1e-10, 1e-14)
+    return state
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("amplitude_v", [10.0, 30.0, 100.0])
+def test_pulse_under_forward_thrust_matches_radau_within_1_nm(amplitude_v: float) -> None:
+    params = StageParams.reference()
+    commands, ticks = pulse_case(amplitude_v)
+    ours, _ = run_stage(params, commands, ticks)
+    ref = radau(params, commands, ticks)
+    assert abs(ours[X_TABLE] - ref[X_TABLE]) < 1e-9
+    np.testing.assert_allclose(ours[[1, 3]], ref[[1, 3]], atol=1e-6)  # velocities, m/s
+    # the case really moved the table: a 2.2 N presliding deflection plus the PZT step
+    assert ref[X_TABLE] > 1.2e-6
+
+
+@pytest.mark.slow
+def test_open_loop_stick_slip_move_matches_radau_within_1_nm() -> None:
+    params = StageParams.reference()
+    commands, ticks = stick_slip_move(0, 5, 4.0), 500
+    ours, _ = run_stage(params, commands, ticks)
+    ref = radau(params, commands, ticks)
+    assert 400e-6 < ref[X_TABLE] < 500e-6  # five bursts carry the table about 440 um
+    assert abs(ours[X_TABLE] - ref[X_TABLE]) < 1e-9
+
+
+@pytest.mark.slow
+def test_lugre_pulse_matches_radau_and_differs_from_elasto_plastic() -> None:
+    lugre = StageParams.reference().replace(friction_model="lugre")
+    commands, ticks = pulse_case(30.0)
+    ours, _ = run_stage(lugre, commands, ticks)
+    ref = radau(lugre, commands, ticks)
+    assert abs(ours[X_TABLE] - ref[X_TABLE]) < 1e-9
+    elasto, _ = run_stage(StageParams.reference(), commands, ticks)
+    assert abs(ours[X_TABLE] - elasto[X_TABLE]) > 1e-6  # LuGre creeps micrometres further
+
+
+def test_exact_linear_steps_agree_with_pure_dormand_prince() -> None:
+    """SimStage's linear-plus-adaptive stepping and the adaptive stepper alone, on one pulse."""
+    params = StageParams.reference()
+    commands, ticks = pulse_case(50.0)
+    ours, _ = run_stage(params, commands, ticks)
+
+    x = np.zeros(6)
+    work, scratch = new_work()
+    hold = SimStage(params).set_vcm_voltage(commands[0].volts)
+    empty = np.zeros(4)
+    integrate(
+        x,
+        0.0,
+        0.05,
+        hold,
+        empty,
+        empty,
+        0,
+        params.vector,
+        DEFAULT_ATOL,
+        DEFAULT_RTOL,
+        work,
+        scratch,
+    )
+    amp = SimStage(params).fire_pzt_pulse(50.0, 2e-3)
+    knots_t = np.array([0.05, 0.05 + 20e-6, 0.052, 0.052 + 20e-6])
+    knots_v = np.array([0.0, amp, amp, 0.0])
+    integrate(
+        x,
+        0.05,
+        0.1,
+        hold,
+        knots_t,
+        knots_v,
+        4,
+        params.vector,
+        DEFAULT_ATOL,
+        DEFAULT_RTOL,
+        work,
+        scratch,
+    )
+    assert abs(x[X_TABLE] - ours[X_TABLE]) < 0.2e-9
+    assert x[X_TABLE] - 1.2e-6 > 300e-9  # the pulse stepped the table
+
+
+def test_a_hold_runs_on_exact_linear_steps() -> None:
+    """While the friction stays elastic the stage takes the exact 1 ms matrix-exponential steps."""
+    stage = SimStage()
+    stage.set_vcm_voltage(2.0)
+    stage.advance(1.0)
+    stats = stage.integrator_stats
+    assert stats["linear_steps"] >= 1000
+    assert stats["linear_steps"] <= 1100
+    assert stats["steps"] == 0  # no adaptive step needed
+
+
+def test_linear_propagator_is_the_matrix_exponential() -> None:
+    """One 1 ms step of the presliding model from a displaced state, against eigen-decomposition."""
+    params = StageParams.reference()
+    phi, gamma, ab = linear_propagators(params)
+    a, b = ab[:, :6], ab[:, 6:]
+    h = 1e-3
+    w, v = np.linalg.eig(a)
+    v_inv = np.linalg.inv(v)
+    expected = (v @ np.diag(np.exp(w * h)) @ v_inv).real
+    np.testing.assert_allclose(phi[6], expected, rtol=1e-6, atol=1e-9)
+    # zero-order hold: Gamma = int_0^h exp(A s) ds B; A has a zero eigenvalue (X - z is constant
+    # while elastic), whose integral is h
+    small = np.abs(w) < 1e-9
+    integral = np.where(small, h, (np.exp(w * h) - 1.0) / np.where(small, 1.0, w))
+    np.testing.assert_allclose(
+        gamma[6], (v @ np.diag(integral) @ v_inv @ b).real, rtol=1e-6, atol=1e-12
+    )
+
+
+def test_pzt_waveform_is_piecewise_linear_through_the_knots() -> None:
+    knots_t = np.array([1.0, 1.5, 3.0, 3.5])
+    knots_v = np.array([0.0, 100.0, 100.0, 0.0])
+    samples = [pzt_voltage(t, knots_t, knots_v, 4) for t in (0.5, 1.0, 1.25, 2.0, 3.25, 3.5, 9.0)]
+    np.testing.assert_allclose(samples, [0.0, 0.0, 50.0, 100.0, 50.0, 0.0, 0.0])
+    assert pzt_voltage(2.0, knots_t, knots_v, 0) == 0.0
