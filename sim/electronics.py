@@ -42,6 +42,8 @@ def gap_sensor(
 
 def require_finite(name: str, value: float) -> float:
     """The value as a float, or a ValueError naming the argument."""
+    if isinstance(value, (bool, str, bytes)):
+        raise ValueError(f"{name} must be a number, got {value!r}")
     try:
         number = float(value)
     except (TypeError, ValueError):

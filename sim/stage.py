@@ -152,7 +152,8 @@ class SimStage:
 
     def advance(self, duration_s: float) -> None:
         """Let the physics run for duration_s with the commands as they are."""
-        if not duration_s >= 0.0:
+        duration_s = require_finite("duration_s", duration_s)
+        if duration_s < 0.0:
             raise ValueError(f"duration_s must be >= 0, got {duration_s!r}")
         t1 = self._t + duration_s
         advance(

@@ -217,6 +217,22 @@ def test_sensor_saturates_at_minus_10_um_and_reports_out_of_range() -> None:
     assert min(r for _, r, _ in samples) == pytest.approx(-10e-6, abs=1e-15)
 
 
+@pytest.mark.parametrize(
+    ("position_m", "reading_m", "out_of_range"),
+    [
+        (489.5e-6, 489.5e-6, False),
+        (490.5e-6, 490e-6, True),
+        (-9.5e-6, -9.5e-6, False),
+        (-10.5e-6, -10e-6, True),
+    ],
+)
+def test_range_ends_at_rest(position_m: float, reading_m: float, out_of_range: bool) -> None:
+    quiet = StageParams.reference().replace(sensor_noise_m=0.0)
+    reading = SimStage(quiet, initial_position_m=position_m).read()
+    assert reading.position_m == pytest.approx(reading_m, abs=1e-15)
+    assert reading.out_of_range is out_of_range
+
+
 def test_gap_sensor_function_clips_then_quantizes() -> None:
     assert gap_sensor(600e-6, 0.0, -10e-6, 490e-6, 10e-9) == (pytest.approx(490e-6), True)
     assert gap_sensor(-1.0, 0.0, -10e-6, 490e-6, 10e-9) == (pytest.approx(-10e-6), True)

@@ -278,3 +278,23 @@ def test_chopping_advance_does_not_change_the_result() -> None:
 
     assert run(1) == pytest.approx(run(50), abs=0.1e-9)
     assert run(50) == pytest.approx(run(5000), abs=0.1e-9)
+
+
+@pytest.mark.parametrize("duration", [math.inf, math.nan, -1e-3, "1e-3", True])
+def test_advance_refuses_non_finite_or_non_numeric_durations(duration: object) -> None:
+    stage = SimStage()
+    with pytest.raises(ValueError, match="duration_s"):
+        stage.advance(duration)  # type: ignore[arg-type]
+    assert stage.time_s == 0.0
+    stage.advance(1e-3)
+    assert stage.time_s == pytest.approx(1e-3)
+
+
+@pytest.mark.parametrize("value", ["2.5", True, b"1"])
+def test_drive_commands_refuse_strings_and_bools(value: object) -> None:
+    stage = SimStage()
+    with pytest.raises(ValueError, match="volts"):
+        stage.set_vcm_voltage(value)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="amplitude_v"):
+        stage.fire_pzt_pulse(value, 2e-3)  # type: ignore[arg-type]
+    assert stage.vcm_voltage_v == 0.0 and stage.pulses_fired == 0
