@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from backend.control.forcing import CoilForcing
 from backend.control.model import NominalModel
 
 SETTLE, DECIDE, AFTER_PULSE, LOCKED = 0, 1, 2, 3
@@ -45,14 +46,13 @@ class ImpactForceController:
         "_avg_i",
         "_coulomb_n",
         "_force_n",
+        "_forcing",
         "_k",
-        "_lead_gain",
         "_model",
         "_phase",
         "_pulse_v",
         "_ticks",
         "_tune",
-        "_v_filt",
         "_y_before",
         "direction",
         "force_n",
@@ -69,10 +69,9 @@ class ImpactForceController:
         self._avg_i = 0
         self._coulomb_n = model.coulomb_friction_n
         tau_l = model.coil_time_constant_s
-        self._lead_gain = max(tau_l / tuning.forcing_time_constant_s, 1.0)
+        self._forcing = CoilForcing(tau_l, tuning.forcing_time_constant_s, 1e-3)
         self._phase = SETTLE
         self._ticks = 0
-        self._v_filt = 0.0
         self._y_before = 0.0
         self._pulse_v = 0.0
         self._force_n = 0.0
@@ -92,7 +91,7 @@ class ImpactForceController:
     def start(self, target_m: float, position_m: float, vcm_voltage_v: float) -> None:
         """Enter the precision state at standstill, with the VCM at vcm_voltage_v."""
         self.direction = 1.0 if target_m >= position_m else -1.0
-        self._v_filt = vcm_voltage_v
+        self._forcing.reset(vcm_voltage_v)
         for i in range(len(self._avg)):
             self._avg[i] = position_m
         self._set_force(self.direction * self._tune.hold_thrust_fraction * self._coulomb_n)
@@ -180,9 +179,6 @@ class ImpactForceController:
     def _drive_vcm(self) -> None:
         """Voltage for the commanded force, with forcing that speeds up the coil current."""
         v_target = self._model.volts_for_force(self._force_n)
-        self._v_filt += (v_target - self._v_filt) * min(
-            1e-3 / self._tune.forcing_time_constant_s, 1.0
-        )
-        v = self._v_filt + self._lead_gain * (v_target - self._v_filt)
+        v = self._forcing.update(v_target)
         v_max = self._model.vcm_voltage_limit_v
         self.vcm_voltage_v = min(max(v, -v_max), v_max)

@@ -10,6 +10,7 @@ mismatch without chattering. With a step reference this is the paper's law exact
 
 from __future__ import annotations
 
+from backend.control.forcing import CoilForcing
 from backend.control.model import NominalModel
 
 
@@ -21,10 +22,9 @@ class Ivsc:
         "_c1",
         "_c2",
         "_dt",
-        "_ff_filt",
+        "_forcing",
         "_k_sw",
         "_ki",
-        "_lead_gain",
         "_model",
         "_phi",
         "_r_over_kv",
@@ -61,8 +61,7 @@ class Ivsc:
         self._v_moving = 0.2 * model.stribeck_velocity_m_per_s
         # The friction feedforward is a force: send it through a lead that cancels the coil's
         # L/R lag (forcing), so the current reaches breakaway in milliseconds, not 3 L/R.
-        self._lead_gain = max(model.coil_time_constant_s / forcing_time_constant_s, 1.0)
-        self._ff_filt = 0.0
+        self._forcing = CoilForcing(model.coil_time_constant_s, forcing_time_constant_s, dt_s)
         self.move_sign = 1.0
         self.z = 0.0
         self.sigma = 0.0
@@ -74,7 +73,7 @@ class Ivsc:
         """Set the integral so the state starts on the surface: no reaching phase, no kick."""
         self.z = (self._c1 * e1 + self._c2 * e2 + e3) / self._ki
         self.move_sign = move_sign
-        self._ff_filt = current_a * self._model.resistance_ohm
+        self._forcing.reset(current_a * self._model.resistance_ohm)
 
     def update(
         self, r: float, r_v: float, r_a: float, r_j: float, x1: float, x2: float, x3: float
@@ -91,10 +90,7 @@ class Ivsc:
         else:
             direction = self.move_sign
         v_ff = self._r_over_kv * direction * self._model.stribeck(abs(x2))
-        self._ff_filt += (v_ff - self._ff_filt) * min(
-            self._dt * self._lead_gain / self._model.coil_time_constant_s, 1.0
-        )
-        forced = self._ff_filt + self._lead_gain * (v_ff - self._ff_filt)
+        forced = self._forcing.update(v_ff)
         u_eq = (
             self._a2 * x2 + self._a3 * x3 + r_j - self._c1 * e2 - self._c2 * e3 + self._ki * error
         ) / self._b + forced
