@@ -5,6 +5,10 @@ A discrete observer on the rigid model (shaft and table together, mass M_t):
     M_t dv/dt = K_v I - c_t v + M_t d,   d: unknown acceleration (friction), modelled as constant.
 The measured current drives the model, so the estimate needs no differentiation of the reading;
 the observer gains place its error dynamics at a chosen bandwidth.
+
+`RigidObserver.kinematic` drops the force model (d is then the acceleration itself). On a table
+held by static friction the force model predicts motion that does not happen, and the estimate
+runs away from the reading until the disturbance catches up; the kinematic form cannot be fooled.
 """
 
 from __future__ import annotations
@@ -53,6 +57,11 @@ class RigidObserver:
         self.position = 0.0
         self.velocity = 0.0
         self.disturbance = 0.0
+
+    @classmethod
+    def kinematic(cls, dt_s: float, bandwidth_rad_s: float) -> RigidObserver:
+        """Position, velocity and acceleration from the reading alone."""
+        return cls(1.0, 0.0, 0.0, dt_s, bandwidth_rad_s)
 
     def reset(self, position_m: float) -> None:
         self.position = position_m

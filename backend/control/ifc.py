@@ -35,7 +35,9 @@ class IfcTuning:
     forcing_time_constant_s: float  # coil current rise with voltage forcing (L/R: none)
     trim_gain: float  # fraction of the elastic correction applied per trim
     lock_tolerance_m: float  # averaged error at which the table is in position
-    average_ticks: int
+    average_ticks: int  # readings averaged for pulse decisions and step measurements
+    fine_band_m: float  # within this error, decide on the longer average (trim and lock)
+    fine_average_ticks: int
 
 
 class ImpactForceController:
@@ -65,7 +67,7 @@ class ImpactForceController:
         self._model = model
         self._tune = tuning
         self._k = [tuning.step_gain_m, tuning.step_gain_m]  # forward, backward
-        self._avg = [0.0] * tuning.average_ticks
+        self._avg = [0.0] * max(tuning.average_ticks, tuning.fine_average_ticks)
         self._avg_i = 0
         self._coulomb_n = model.coulomb_friction_n
         tau_l = model.coil_time_constant_s
@@ -103,24 +105,31 @@ class ImpactForceController:
         self._phase = SETTLE
         self._ticks = 0
 
-    def _average(self) -> float:
-        return sum(self._avg) / len(self._avg)
+    def _average(self, n: int = 0) -> float:
+        """Mean of the last n readings (default: the pulse-decision window)."""
+        n = n or self._tune.average_ticks
+        buf, size = self._avg, len(self._avg)
+        total = 0.0
+        for k in range(1, n + 1):
+            total += buf[(self._avg_i - k) % size]
+        return total / n
 
-    def update(self, target_m: float, position_m: float) -> None:
+    def update(self, target_m: float, position_m: float, still: bool) -> None:
         """One 1 ms tick; sets vcm_voltage_v and pulse_amplitude_v (0 for no pulse)."""
         tune = self._tune
+        target_m = self._model.reading_window_center(target_m)
         self._avg[self._avg_i] = position_m
         self._avg_i = (self._avg_i + 1) % len(self._avg)
         self.pulse_amplitude_v = 0.0
         self._ticks += 1
-        if self._phase == SETTLE and self._ticks >= tune.settle_ticks:
+        if self._phase == SETTLE and self._ticks >= tune.settle_ticks and still:
             self._phase = DECIDE
         elif self._phase == AFTER_PULSE and self._ticks >= tune.pzt_period_ticks:
             self._learn(self.direction * (self._average() - self._y_before))
             self._phase = DECIDE
         elif self._phase == LOCKED:
-            error = target_m - self._average()
-            if abs(error) > 2.0 * tune.lock_tolerance_m:
+            error = target_m - self._average(tune.fine_average_ticks)
+            if abs(error) > 3.0 * tune.lock_tolerance_m:
                 self._phase = DECIDE
         if self._phase == DECIDE:
             self._decide(target_m)
@@ -130,9 +139,13 @@ class ImpactForceController:
         tune = self._tune
         y = self._average()
         error = target_m - y
-        if abs(error) <= tune.lock_tolerance_m:
-            self._phase = LOCKED
-            return
+        if abs(error) <= tune.fine_band_m:
+            if self._ticks < tune.fine_average_ticks:
+                return  # let the longer average fill after the last action
+            error = target_m - self._average(tune.fine_average_ticks)
+            if abs(error) <= tune.lock_tolerance_m:
+                self._phase = LOCKED
+                return
         sigma0 = self._model.bristle_stiffness_n_per_m
         limit = tune.trim_limit_fraction * self._coulomb_n
         trimmed = self._force_n + tune.trim_gain * sigma0 * error

@@ -27,6 +27,7 @@ class NominalModel:
     breakaway_ratio: float
     vcm_voltage_limit_v: float
     pzt_voltage_max_v: float
+    sensor_resolution_m: float
 
     @classmethod
     def from_params(cls, p: StageParams) -> NominalModel:
@@ -44,6 +45,7 @@ class NominalModel:
             breakaway_ratio=p.breakaway_ratio,
             vcm_voltage_limit_v=p.vcm_dac_range_v * p.vcm_amplifier_gain,
             pzt_voltage_max_v=p.pzt_dac_range_v * p.pzt_amplifier_gain,
+            sensor_resolution_m=p.sensor_resolution_m,
         )
 
     @classmethod
@@ -81,3 +83,14 @@ class NominalModel:
         return self.coulomb_friction_n + (
             self.static_friction_n - self.coulomb_friction_n
         ) * math.exp(-ratio * ratio)
+
+    def reading_window_center(self, target_m: float) -> float:
+        """Where to put the table so that the quantized reading stays within one count of the
+        target: the target itself if it lies on the sensor's grid, else midway between the two
+        counts around it (a rounding boundary, where the averaged reading is also sharpest)."""
+        q = self.sensor_resolution_m
+        counts = target_m / q
+        nearest = round(counts)
+        if abs(counts - nearest) < 1e-6:
+            return nearest * q
+        return (math.floor(counts) + 0.5) * q

@@ -1,8 +1,8 @@
 """Reference trajectories for the rough move: where the table should be at each instant.
 
 Tracking a smooth reference instead of a step keeps the IVSC's error small, so its integral does
-not wind up while the table sticks before breakaway, and lets the move pass through the Stribeck
-region (velocity-weakening friction, unstable to regulate) quickly instead of crawling through it.
+not wind up, and lets the move cross the Stribeck region (velocity-weakening friction, unstable to
+regulate) quickly instead of crawling through it. Profiles are planned in place: no allocation.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import math
 
 
 class Profile:
-    """Position, velocity, acceleration and jerk of the reference at time t since the move began."""
+    """Position, velocity, acceleration and jerk of the reference at time t since the plan."""
 
     __slots__ = ("a", "j", "r", "v")
 
@@ -23,43 +23,49 @@ class Profile:
 
 
 class QuinticProfile(Profile):
-    """Minimum-jerk move of duration T: r = r0 + D (10 s^3 - 15 s^4 + 6 s^5), s = t / T."""
+    """Quintic from (x0, v0, a = 0) to (x1, 0, 0) in T: minimum jerk when v0 = 0."""
 
-    __slots__ = ("_d", "_r0", "_t")
+    __slots__ = ("_c", "_t", "_x1")
 
-    def __init__(
-        self,
-        start_m: float,
-        target_m: float,
-        max_speed_m_s: float,
-        max_accel_m_s2: float,
-        min_duration_s: float,
-    ) -> None:
+    def __init__(self) -> None:
         super().__init__()
-        d = target_m - start_m
-        self._r0, self._d = start_m, d
-        self._t = max(
-            min_duration_s,
-            1.875 * abs(d) / max_speed_m_s,
-            math.sqrt(5.774 * abs(d) / max_accel_m_s2),
-        )
-        self.r = start_m
+        self._c = [0.0] * 6
+        self._t = 0.0
+        self._x1 = 0.0
+
+    @staticmethod
+    def duration(
+        distance_m: float, max_speed_m_s: float, max_accel_m_s2: float, min_duration_s: float
+    ) -> float:
+        """Shortest T within the speed and acceleration limits of a rest-to-rest move."""
+        d = abs(distance_m)
+        return max(min_duration_s, 1.875 * d / max_speed_m_s, math.sqrt(5.774 * d / max_accel_m_s2))
 
     @property
     def duration_s(self) -> float:
         return self._t
 
+    def plan(self, x0: float, v0: float, x1: float, duration_s: float) -> None:
+        T = duration_s
+        d = x1 - x0
+        c = self._c
+        c[0], c[1], c[2] = x0, v0, 0.0
+        c[3] = (20.0 * d - 12.0 * v0 * T) / (2.0 * T**3)
+        c[4] = (-30.0 * d + 16.0 * v0 * T) / (2.0 * T**4)
+        c[5] = (12.0 * d - 6.0 * v0 * T) / (2.0 * T**5)
+        self._t, self._x1 = T, x1
+        self.sample(0.0)
+
     def sample(self, t_s: float) -> None:
-        T, d = self._t, self._d
-        if t_s >= T:
-            self.r, self.v, self.a, self.j = self._r0 + d, 0.0, 0.0, 0.0
+        if t_s >= self._t:
+            self.r, self.v, self.a, self.j = self._x1, 0.0, 0.0, 0.0
             return
-        s = max(t_s, 0.0) / T
-        s2 = s * s
-        self.r = self._r0 + d * s2 * s * (10.0 - 15.0 * s + 6.0 * s2)
-        self.v = d / T * s2 * (30.0 - 60.0 * s + 30.0 * s2)
-        self.a = d / (T * T) * s * (60.0 - 180.0 * s + 120.0 * s2)
-        self.j = d / (T * T * T) * (60.0 - 360.0 * s + 360.0 * s2)
+        c = self._c
+        t = max(t_s, 0.0)
+        self.r = c[0] + t * (c[1] + t * (c[2] + t * (c[3] + t * (c[4] + t * c[5]))))
+        self.v = c[1] + t * (2.0 * c[2] + t * (3.0 * c[3] + t * (4.0 * c[4] + t * 5.0 * c[5])))
+        self.a = 2.0 * c[2] + t * (6.0 * c[3] + t * (12.0 * c[4] + t * 20.0 * c[5]))
+        self.j = 6.0 * c[3] + t * (24.0 * c[4] + t * 60.0 * c[5])
 
 
 class TriplePoleProfile(Profile):
@@ -67,10 +73,13 @@ class TriplePoleProfile(Profile):
 
     __slots__ = ("_d", "_lam", "_r0")
 
-    def __init__(self, start_m: float, target_m: float, pole_rad_s: float) -> None:
+    def __init__(self, pole_rad_s: float) -> None:
         super().__init__()
-        self._r0, self._d, self._lam = start_m, target_m - start_m, pole_rad_s
-        self.r = start_m
+        self._r0, self._d, self._lam = 0.0, 0.0, pole_rad_s
+
+    def plan(self, x0: float, x1: float) -> None:
+        self._r0, self._d = x0, x1 - x0
+        self.sample(0.0)
 
     def sample(self, t_s: float) -> None:
         lam, d = self._lam, self._d

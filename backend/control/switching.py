@@ -14,9 +14,8 @@ from dataclasses import dataclass
 
 from backend.control.estimator import RigidObserver
 from backend.control.ifc import IfcTuning, ImpactForceController
-from backend.control.ivsc import Ivsc
 from backend.control.model import NominalModel
-from backend.control.profile import Profile, QuinticProfile, TriplePoleProfile
+from backend.control.rough import RoughMove, RoughTuning
 
 IDLE, ROUGH, PRECISION, HOLDING = "idle", "rough", "precision", "holding"
 DT_S = 1e-3
@@ -25,17 +24,11 @@ DT_S = 1e-3
 @dataclass(frozen=True, slots=True)
 class SwitchingTuning:
     name: str
-    pole_rad_s: float
-    switching_gain_v: float
-    boundary_layer: float
     observer_bandwidth_rad_s: float
     switch_error_m: float  # eps of eq. 8
-    profile: str  # "triple-pole" (paper: reference = its closed loop) or "quintic"
-    profile_pole_rad_s: float
-    max_speed_m_s: float
-    max_accel_m_s2: float
     standstill_m_per_s: float
     standstill_ticks: int
+    rough: RoughTuning
     ifc: IfcTuning
 
 
@@ -44,12 +37,10 @@ class SwitchingController:
         "_friction_n",
         "_friction_w",
         "_ifc",
-        "_ivsc",
         "_model",
         "_observer",
-        "_profile",
+        "_rough",
         "_still",
-        "_t_move",
         "_tune",
         "mode",
         "pulse_amplitude_v",
@@ -62,27 +53,12 @@ class SwitchingController:
         self._model = model or NominalModel.reference()
         self._tune = tuning
         m = self._model
-        self._observer = RigidObserver(
-            m.total_mass_kg,
-            m.damping_ns_per_m,
-            m.force_constant_n_per_a,
-            DT_S,
-            tuning.observer_bandwidth_rad_s,
-        )
-        self._ivsc = Ivsc(
-            m,
-            tuning.pole_rad_s,
-            tuning.switching_gain_v,
-            tuning.boundary_layer,
-            DT_S,
-            tuning.ifc.forcing_time_constant_s,
-        )
+        self._observer = RigidObserver.kinematic(DT_S, tuning.observer_bandwidth_rad_s)
+        self._rough = RoughMove(m, tuning.rough, DT_S)
         self._ifc = ImpactForceController(m, tuning.ifc)
         self._friction_n = m.coulomb_friction_n
         self._friction_w = 0.0
         self._still = 0
-        self._profile: Profile = QuinticProfile(0.0, 0.0, 1.0, 1.0, 0.0)
-        self._t_move = 0.0
         self.mode = IDLE
         self.target_m = 0.0
         self.vcm_voltage_v = 0.0
@@ -95,11 +71,11 @@ class SwitchingController:
 
     @property
     def u_eq_v(self) -> float:
-        return self._ivsc.u_eq if self.mode == ROUGH else 0.0
+        return self._rough.ivsc.u_eq if self.mode == ROUGH and self._rough.tracking else 0.0
 
     @property
     def delta_u_v(self) -> float:
-        return self._ivsc.delta_u if self.mode == ROUGH else 0.0
+        return self._rough.ivsc.delta_u if self.mode == ROUGH and self._rough.tracking else 0.0
 
     @property
     def velocity_m_per_s(self) -> float:
@@ -129,25 +105,12 @@ class SwitchingController:
         ):
             self._enter_precision(position_m)
         else:
-            self._enter_rough(current_a)
+            self._enter_rough(position_m, current_a)
 
-    def _enter_rough(self, current_a: float) -> None:
-        obs = self._observer
-        tune = self._tune
-        if tune.profile == "triple-pole":
-            self._profile = TriplePoleProfile(obs.position, self.target_m, tune.profile_pole_rad_s)
-        else:
-            self._profile = QuinticProfile(
-                obs.position, self.target_m, tune.max_speed_m_s, tune.max_accel_m_s2, 0.02
-            )
-        self._t_move = 0.0
-        self._ivsc.start(
-            0.0,
-            obs.velocity,
-            obs.acceleration(current_a),
-            1.0 if self.target_m >= obs.position else -1.0,
-            current_a,
-        )
+    def _enter_rough(self, position_m: float, current_a: float) -> None:
+        m = self._model
+        static = m.static_friction_n * self._friction_n / m.coulomb_friction_n
+        self._rough.start(self.target_m, position_m, self._observer.velocity, current_a, static)
         self.mode = ROUGH
 
     def _enter_precision(self, position_m: float) -> None:
@@ -163,34 +126,35 @@ class SwitchingController:
         v = obs.velocity
         self._still = self._still + 1 if abs(v) < tune.standstill_m_per_s else 0
         self.pulse_amplitude_v = 0.0
-        mode = self.mode
-        if mode == ROUGH:
+        if self.mode == ROUGH:
             self._learn_friction(v, current_a)
             error = self.target_m - position_m
-            if abs(error) < tune.switch_error_m and self._still >= tune.standstill_ticks:
+            # Within eps: switch at standstill (eq. 8), or as soon as the quintic reference has
+            # ended, since near the target the friction feedforward can make the table hunt;
+            # the IFC's hold thrust stops it and no pulse fires before it stands still.
+            still = self._still >= tune.standstill_ticks
+            if (
+                self._rough.tracking
+                and abs(error) < tune.switch_error_m
+                and (
+                    still
+                    or (self._rough.reference_done and abs(v) < 20.0 * tune.standstill_m_per_s)
+                )
+            ):
                 self._enter_precision(position_m)
             else:
-                prof = self._profile
-                prof.sample(self._t_move)
-                self._t_move += DT_S
-                self.vcm_voltage_v = self._ivsc.update(
-                    prof.r,
-                    prof.v,
-                    prof.a,
-                    prof.j,
-                    obs.position,
-                    v,
-                    self._acceleration(v, current_a),
+                self.vcm_voltage_v = self._rough.update(
+                    obs.position, v, self._acceleration(v, current_a), current_a
                 )
                 return
         if self.mode in (PRECISION, HOLDING):
             ifc = self._ifc
-            ifc.update(self.target_m, position_m)
+            ifc.update(self.target_m, position_m, self._still >= tune.standstill_ticks)
             self.vcm_voltage_v = ifc.vcm_voltage_v
             self.pulse_amplitude_v = ifc.pulse_amplitude_v
             self.mode = HOLDING if ifc.locked else PRECISION
             if abs(self.target_m - position_m) >= 2.0 * tune.switch_error_m:
-                self._enter_rough(current_a)  # disturbed far away: start over
+                self._enter_rough(position_m, current_a)  # disturbed far away: start over
 
     def _acceleration(self, v: float, current_a: float) -> float:
         """Table acceleration from the measured current and the friction model: the observer's

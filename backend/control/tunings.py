@@ -4,21 +4,31 @@ best), `pid` (the VCM-only baseline)."""
 from __future__ import annotations
 
 from backend.control.ifc import IfcTuning
+from backend.control.rough import RoughTuning
 from backend.control.switching import SwitchingTuning
+
+COIL_TIME_CONSTANT_S = 0.094 / 3.657
 
 PAPER = SwitchingTuning(
     name="paper",
-    pole_rad_s=30.0,
-    switching_gain_v=5.0,
-    boundary_layer=0.45,
-    observer_bandwidth_rad_s=120.0,
+    observer_bandwidth_rad_s=150.0,
     switch_error_m=10e-6,
-    profile="triple-pole",
-    profile_pole_rad_s=8.0,
-    max_speed_m_s=0.0,
-    max_accel_m_s2=0.0,
     standstill_m_per_s=20e-6,
     standstill_ticks=10,
+    rough=RoughTuning(
+        pole_rad_s=60.0,
+        switching_gain_v=5.0,
+        boundary_layer=0.45,
+        profile="triple-pole",
+        profile_pole_rad_s=8.0,
+        max_speed_m_s=0.0,
+        max_accel_m_s2=0.0,
+        breakaway_margin=1.02,
+        breakaway_ramp_n_per_s=5.0,
+        breakaway_distance_m=3e-6,
+        breakaway_speed_m_s=1e-3,
+        forcing_time_constant_s=COIL_TIME_CONSTANT_S,
+    ),
     ifc=IfcTuning(
         pzt_period_ticks=10,
         pulse_width_s=2e-3,
@@ -29,26 +39,35 @@ PAPER = SwitchingTuning(
         threshold_v=7.0,
         step_gain_m=2.1e-9,
         settle_ticks=80,
-        forcing_time_constant_s=0.094 / 3.657,
+        forcing_time_constant_s=COIL_TIME_CONSTANT_S,
         trim_gain=0.5,
-        lock_tolerance_m=4e-9,
+        lock_tolerance_m=1.5e-9,
         average_ticks=8,
+        fine_band_m=30e-9,
+        fine_average_ticks=16,
     ),
 )
 
 HYBRID = SwitchingTuning(
     name="hybrid",
-    pole_rad_s=50.0,
-    switching_gain_v=5.0,
-    boundary_layer=0.45,
-    observer_bandwidth_rad_s=200.0,
+    observer_bandwidth_rad_s=250.0,
     switch_error_m=4e-6,
-    profile="quintic",
-    profile_pole_rad_s=0.0,
-    max_speed_m_s=8e-3,
-    max_accel_m_s2=0.5,
     standstill_m_per_s=50e-6,
     standstill_ticks=4,
+    rough=RoughTuning(
+        pole_rad_s=80.0,
+        switching_gain_v=5.0,
+        boundary_layer=0.45,
+        profile="quintic",
+        profile_pole_rad_s=0.0,
+        max_speed_m_s=8e-3,
+        max_accel_m_s2=0.5,
+        breakaway_margin=1.05,
+        breakaway_ramp_n_per_s=20.0,
+        breakaway_distance_m=3e-6,
+        breakaway_speed_m_s=1e-3,
+        forcing_time_constant_s=4e-3,
+    ),
     ifc=IfcTuning(
         pzt_period_ticks=4,
         pulse_width_s=1e-3,
@@ -61,8 +80,10 @@ HYBRID = SwitchingTuning(
         settle_ticks=6,
         forcing_time_constant_s=4e-3,
         trim_gain=0.6,
-        lock_tolerance_m=4e-9,
+        lock_tolerance_m=1.5e-9,
         average_ticks=4,
+        fine_band_m=30e-9,
+        fine_average_ticks=16,
     ),
 )
 

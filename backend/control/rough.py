@@ -1,0 +1,152 @@
+"""The rough move on the VCM: breakaway, then IVSC tracking of a smooth reference.
+
+A table resting on dry friction does not follow a reference until the thrust exceeds static
+friction; a reference that starts without it runs ahead, and the table then lurches after it at
+breakaway with a velocity error no linear loop can brake in time. So a move starts with a forced
+breakaway: the thrust is driven (with coil forcing) just above the estimated static friction, and
+raised while the table stays stuck. Once it slides, the reference is planned from where the table
+actually is and how fast it moves, and the IVSC tracks it to the target.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from backend.control.forcing import CoilForcing
+from backend.control.ivsc import Ivsc
+from backend.control.model import NominalModel
+from backend.control.profile import QuinticProfile, TriplePoleProfile
+
+BREAKAWAY, TRACKING = 0, 1
+
+
+@dataclass(frozen=True, slots=True)
+class RoughTuning:
+    pole_rad_s: float  # lambda of the IVSC's error dynamics
+    switching_gain_v: float
+    boundary_layer: float
+    profile: str  # "triple-pole" (the paper's closed loop as the reference) or "quintic"
+    profile_pole_rad_s: float
+    max_speed_m_s: float
+    max_accel_m_s2: float
+    breakaway_margin: float  # thrust over the estimated static friction at the start
+    breakaway_ramp_n_per_s: float  # added while the table stays stuck
+    breakaway_distance_m: float  # travel that proves the table slides (beyond presliding)
+    breakaway_speed_m_s: float
+    forcing_time_constant_s: float
+
+
+class RoughMove:
+    __slots__ = (
+        "_dir",
+        "_dt",
+        "_force_n",
+        "_forcing",
+        "_ivsc",
+        "_model",
+        "_phase",
+        "_quintic",
+        "_start_m",
+        "_t",
+        "_target_m",
+        "_triple",
+        "_tune",
+    )
+
+    def __init__(self, model: NominalModel, tuning: RoughTuning, dt_s: float) -> None:
+        self._model = model
+        self._tune = tuning
+        self._dt = dt_s
+        self._ivsc = Ivsc(
+            model,
+            tuning.pole_rad_s,
+            tuning.switching_gain_v,
+            tuning.boundary_layer,
+            dt_s,
+            tuning.forcing_time_constant_s,
+        )
+        self._forcing = CoilForcing(
+            model.coil_time_constant_s, tuning.forcing_time_constant_s, dt_s
+        )
+        self._quintic = QuinticProfile()
+        self._triple = TriplePoleProfile(tuning.profile_pole_rad_s)
+        self._phase = BREAKAWAY
+        self._dir = 1.0
+        self._force_n = 0.0
+        self._start_m = 0.0
+        self._target_m = 0.0
+        self._t = 0.0
+
+    @property
+    def ivsc(self) -> Ivsc:
+        return self._ivsc
+
+    @property
+    def tracking(self) -> bool:
+        return self._phase == TRACKING
+
+    @property
+    def reference_done(self) -> bool:
+        """The quintic reference has reached the target (never for the paper's triple pole)."""
+        return (
+            self._phase == TRACKING
+            and self._tune.profile != "triple-pole"
+            and self._t >= self._quintic.duration_s
+        )
+
+    def start(
+        self,
+        target_m: float,
+        position_m: float,
+        velocity_m_s: float,
+        current_a: float,
+        static_friction_n: float,
+    ) -> None:
+        self._target_m = target_m
+        self._start_m = position_m
+        self._dir = 1.0 if target_m >= position_m else -1.0
+        self._forcing.reset(current_a * self._model.resistance_ohm)
+        if self._dir * velocity_m_s > self._tune.breakaway_speed_m_s:
+            self._track(position_m, velocity_m_s, current_a)
+        else:
+            self._phase = BREAKAWAY
+            self._force_n = self._tune.breakaway_margin * static_friction_n
+
+    def _track(self, position_m: float, velocity_m_s: float, current_a: float) -> None:
+        tune = self._tune
+        if tune.profile == "triple-pole":
+            self._triple.plan(position_m, self._target_m)
+        else:
+            d = self._target_m - position_m
+            duration = QuinticProfile.duration(d, tune.max_speed_m_s, tune.max_accel_m_s2, 0.02)
+            # A table already sliding toward the target keeps its speed into the plan.
+            v0 = velocity_m_s if velocity_m_s * d > 0.0 else 0.0
+            self._quintic.plan(position_m, v0, self._target_m, duration)
+        self._t = 0.0
+        self._ivsc.start(0.0, 0.0, 0.0, self._dir, current_a)
+        self._phase = TRACKING
+
+    def update(
+        self, position_m: float, velocity_m_s: float, acceleration_m_s2: float, current_a: float
+    ) -> float:
+        """One sample: the VCM voltage."""
+        tune = self._tune
+        if self._phase == BREAKAWAY:
+            moved = self._dir * (position_m - self._start_m)
+            if (
+                moved > tune.breakaway_distance_m
+                or self._dir * velocity_m_s > tune.breakaway_speed_m_s
+            ):
+                self._track(position_m, velocity_m_s, current_a)
+            else:
+                self._force_n += tune.breakaway_ramp_n_per_s * self._dt
+                steady = self._model.volts_for_force(self._dir * self._force_n)
+                v = self._forcing.update(steady)
+                limit = self._model.vcm_voltage_limit_v
+                return min(max(v, -limit), limit)
+        prof = self._quintic if tune.profile != "triple-pole" else self._triple
+        prof.sample(self._t)
+        self._t += self._dt
+        return self._ivsc.update(
+            prof.r, prof.v, prof.a, prof.j, position_m, velocity_m_s, acceleration_m_s2
+        )
