@@ -94,6 +94,46 @@ def _identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_control(args: argparse.Namespace) -> int:
+    from backend.scenario.bench import format_table, run_bench
+
+    def say(what: str) -> None:
+        print(f"  ... {what}", file=sys.stderr, flush=True)
+
+    result = run_bench(args.random_count, args.robust_count, progress=say)
+    _print_json_or_table(result, args.json, format_table(result))
+    return 0
+
+
+def _scenario(args: argparse.Namespace) -> int:
+    from backend.scenario import command
+
+    params = _load_plant(args.plant)
+    try:
+        command.check_controller(args.controller)
+        plan = command.plan(
+            args.scenario,
+            params,
+            count=args.count,
+            seed=args.seed,
+            targets_um=args.targets,
+            window_s=args.window_s,
+            start_um=args.start_um,
+        )
+        out = command.prepare_out(args.out)
+    except command.ScenarioError as exc:
+        raise _UsageError(str(exc)) from None
+    result = command.execute(plan, args.controller, params, seed=args.seed or 0)
+    if out is not None:
+        command.write_outputs(
+            result, out, f"{args.scenario} scenario, {args.controller} controller"
+        )
+    _print_json_or_table(
+        command.as_json(result, args.scenario), args.json, command.table(result, args.scenario)
+    )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="piezo-console", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -114,6 +154,30 @@ def build_parser() -> argparse.ArgumentParser:
         help="LSODA relative tolerance for the comparison (default 1e-6)",
     )
     b_sim.set_defaults(run=_bench_sim)
+
+    scen = sub.add_parser("scenario", help="run a scenario in simulated time (spec/metrics.md)")
+    scen.add_argument("scenario", help="paper, random or moves")
+    scen.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")
+    scen.add_argument("--controller", default="hybrid", help="hybrid (default), paper or pid")
+    scen.add_argument("--count", type=int, help="random: number of moves (default 20)")
+    scen.add_argument("--seed", type=int, help="random: target seed (default 0); also noise")
+    scen.add_argument("--targets", metavar="UM,UM,...", help="moves: targets in um")
+    scen.add_argument("--start-um", type=float, help="moves: start position (default 0 um)")
+    scen.add_argument("--window-s", type=float, help="seconds per move (default 1.5; paper 2.5)")
+    scen.add_argument("--json", action="store_true", help="print one JSON object")
+    scen.add_argument("--out", metavar="DIR", help="write telemetry.csv and figure.png here")
+    scen.set_defaults(run=_scenario)
+
+    b_ctl = bench_sub.add_parser("control", help="every controller figure, beside the paper's")
+    b_ctl.add_argument("--json", action="store_true", help="print one JSON object")
+    b_ctl.add_argument("--random-count", type=int, default=200, help="random moves (default 200)")
+    b_ctl.add_argument(
+        "--robust-count",
+        type=int,
+        default=50,
+        help="random moves per robustness plant (default 50)",
+    )
+    b_ctl.set_defaults(run=_bench_control)
 
     ident = sub.add_parser("identify", help="identify the VCM parameters (paper Sec. VI.A)")
     ident.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")

@@ -53,7 +53,10 @@ class ImpactForceController:
         "_model",
         "_phase",
         "_pulse_v",
+        "_stiffness",
         "_ticks",
+        "_trim_df",
+        "_trim_y0",
         "_tune",
         "_y_before",
         "direction",
@@ -70,6 +73,9 @@ class ImpactForceController:
         self._avg = [0.0] * max(tuning.average_ticks, tuning.fine_average_ticks)
         self._avg_i = 0
         self._coulomb_n = model.coulomb_friction_n
+        self._stiffness = model.bristle_stiffness_n_per_m
+        self._trim_df = 0.0
+        self._trim_y0 = 0.0
         tau_l = model.coil_time_constant_s
         self._forcing = CoilForcing(tau_l, tuning.forcing_time_constant_s, 1e-3)
         self._phase = SETTLE
@@ -90,10 +96,12 @@ class ImpactForceController:
     def set_friction_estimate(self, coulomb_n: float) -> None:
         self._coulomb_n = coulomb_n
 
-    def start(self, target_m: float, position_m: float, vcm_voltage_v: float) -> None:
-        """Enter the precision state at standstill, with the VCM at vcm_voltage_v."""
+    def start(self, target_m: float, position_m: float, current_a: float) -> None:
+        """Enter the precision state with the coil carrying current_a (measured)."""
         self.direction = 1.0 if target_m >= position_m else -1.0
-        self._forcing.reset(vcm_voltage_v)
+        # The forcing lead starts from the coil's present current, not from the last command.
+        self._forcing.reset(current_a * self._model.resistance_ohm)
+        self._trim_df = 0.0
         for i in range(len(self._avg)):
             self._avg[i] = position_m
         self._set_force(self.direction * self._tune.hold_thrust_fraction * self._coulomb_n)
@@ -146,12 +154,14 @@ class ImpactForceController:
             if abs(error) <= tune.lock_tolerance_m:
                 self._phase = LOCKED
                 return
-        sigma0 = self._model.bristle_stiffness_n_per_m
+        self._learn_stiffness(target_m - error)
         limit = tune.trim_limit_fraction * self._coulomb_n
-        trimmed = self._force_n + tune.trim_gain * sigma0 * error
+        trimmed = self._force_n + tune.trim_gain * self._stiffness * error
         hold = self.direction * tune.hold_thrust_fraction * self._coulomb_n
         ahead = error * self.direction > 0.0
         if -limit <= trimmed <= limit and (not ahead or trimmed * self.direction <= limit):
+            self._trim_df = trimmed - self._force_n
+            self._trim_y0 = target_m - error
             self._set_force(trimmed)
             return
         if not ahead:
@@ -164,6 +174,16 @@ class ImpactForceController:
             return
         wanted = tune.aim_fraction * abs(error) + tune.aim_beyond_m
         self._fire(wanted, y)
+
+    def _learn_stiffness(self, y_m: float) -> None:
+        """The presliding stiffness seen by the last trim: dF over the move it caused."""
+        df, self._trim_df = self._trim_df, 0.0
+        moved = y_m - self._trim_y0
+        if abs(df) < 0.01 or abs(moved) < 5e-9 or moved * df <= 0.0:
+            return
+        nominal = self._model.bristle_stiffness_n_per_m
+        measured = min(max(df / moved, 0.3 * nominal), 3.0 * nominal)
+        self._stiffness = (self._stiffness * measured) ** 0.5
 
     def _fire(self, wanted_m: float, y_m: float) -> None:
         tune = self._tune

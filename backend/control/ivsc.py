@@ -83,7 +83,11 @@ class Ivsc:
         error = r - x1
         self.sigma = -self._c1 * error + self._c2 * e2 + e3 - self._ki * self.z
         # Friction opposes the motion; at rest the table is about to move the way it is pushed.
-        if abs(x2) > self._v_moving:
+        if abs(r_v) > self._v_moving:
+            # The reference moves: friction opposes that motion. The estimated velocity would
+            # flip the feedforward at every small oscillation of a stick-slip table.
+            direction = 1.0 if r_v > 0.0 else -1.0
+        elif abs(x2) > self._v_moving:
             direction = 1.0 if x2 > 0.0 else -1.0
         elif error != 0.0 and abs(error) > 1e-6:
             direction = 1.0 if error > 0.0 else -1.0

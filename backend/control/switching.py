@@ -103,7 +103,7 @@ class SwitchingController:
             abs(target_m - position_m) < self._tune.switch_error_m
             and self._still >= self._tune.standstill_ticks
         ):
-            self._enter_precision(position_m)
+            self._enter_precision(position_m, current_a)
         else:
             self._enter_rough(position_m, current_a)
 
@@ -113,9 +113,9 @@ class SwitchingController:
         self._rough.start(self.target_m, position_m, self._observer.velocity, current_a, static)
         self.mode = ROUGH
 
-    def _enter_precision(self, position_m: float) -> None:
+    def _enter_precision(self, position_m: float, current_a: float) -> None:
         self._ifc.set_friction_estimate(self._friction_n)
-        self._ifc.start(self.target_m, position_m, self.vcm_voltage_v)
+        self._ifc.start(self.target_m, position_m, current_a)
         self.mode = PRECISION
 
     def tick(self, position_m: float, current_a: float) -> None:
@@ -141,7 +141,7 @@ class SwitchingController:
                     or (self._rough.reference_done and abs(v) < 20.0 * tune.standstill_m_per_s)
                 )
             ):
-                self._enter_precision(position_m)
+                self._enter_precision(position_m, current_a)
             else:
                 self.vcm_voltage_v = self._rough.update(
                     obs.position, v, self._acceleration(v, current_a), current_a
@@ -173,11 +173,16 @@ class SwitchingController:
         ) / m.total_mass_kg
 
     def _learn_friction(self, v: float, current_a: float) -> None:
-        """Coulomb friction from the observer's disturbance while sliding steadily."""
+        """Coulomb friction from the force balance while sliding steadily, past the Stribeck
+        region: F_t = K_v I - c v - M a, with the measured current and the observed motion."""
         m = self._model
-        if abs(v) < 10.0 * m.stribeck_velocity_m_per_s * 0.3:
+        acc = self._observer.disturbance
+        # Only near-steady sliding: the observed acceleration lags, so its term is trusted only
+        # when small, and only while the thrust pushes along the motion.
+        if abs(v) < 3.0 * m.stribeck_velocity_m_per_s or abs(acc) > 0.3 or current_a * v <= 0.0:
             return
-        sliding = -self._observer.disturbance * m.total_mass_kg * (1.0 if v > 0 else -1.0)
+        thrust = m.force_constant_n_per_a * current_a - m.damping_ns_per_m * v
+        sliding = (thrust - m.total_mass_kg * acc) * (1.0 if v > 0 else -1.0)
         if 0.2 * m.coulomb_friction_n < sliding < 3.0 * m.coulomb_friction_n:
             self._friction_w = min(self._friction_w + 1.0, 50.0)
             self._friction_n += (sliding - self._friction_n) / self._friction_w

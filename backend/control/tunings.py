@@ -50,7 +50,7 @@ PAPER = SwitchingTuning(
 
 HYBRID = SwitchingTuning(
     name="hybrid",
-    observer_bandwidth_rad_s=250.0,
+    observer_bandwidth_rad_s=500.0,
     switch_error_m=4e-6,
     standstill_m_per_s=50e-6,
     standstill_ticks=4,

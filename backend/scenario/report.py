@@ -50,7 +50,7 @@ def write_figure(result: RunResult, path: Path, title: str) -> None:
     ax.plot(t, c["target_um"], "k--", lw=0.8, label="target")
     ax.set_ylabel("displacement (um)")
     ax.set_title(title)
-    ax.legend(loc="center right")
+    ax.legend(loc="upper center")
     # Zoom on the final approach of the first move.
     move = result.moves[0]
     if move.settle_s is not None:

@@ -161,6 +161,13 @@ def run_moves(
     return RunResult(controller_name, k * TICK_S, wall, moves, tel)
 
 
+def warm_up(params: StageParams | None = None) -> None:
+    """Load (or compile) the integrator before anything is timed."""
+    stage = SimStage(params or StageParams.reference())
+    stage.fire_pzt_pulse(10.0, 1e-3)
+    stage.advance(2e-3)
+
+
 def paper_targets() -> tuple[list[float], list[float]]:
     """The paper scenario: 450 um at t = 0, 200 um at t = 2.5 s, end at 5 s."""
     return [450e-6, 200e-6], [2.5, 2.5]
