@@ -89,3 +89,34 @@ class TriplePoleProfile(Profile):
         self.v = d * lam * e * 0.5 * u * u
         self.a = d * lam * lam * e * (u - 0.5 * u * u)
         self.j = d * lam**3 * e * (1.0 - 2.0 * u + 0.5 * u * u)
+
+
+class RampProfile(Profile):
+    """Constant velocity v reached from v0 under an acceleration limit: the continuous jog."""
+
+    __slots__ = ("_accel", "_t_ramp", "_v", "_v0", "_x0")
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._x0 = self._v0 = self._v = self._t_ramp = 0.0
+        self._accel = 1.0
+
+    def plan(self, x0: float, v0: float, velocity_m_s: float, max_accel_m_s2: float) -> None:
+        self._x0, self._v0, self._v = x0, v0, velocity_m_s
+        dv = velocity_m_s - v0
+        self._accel = max_accel_m_s2 if dv >= 0.0 else -max_accel_m_s2
+        self._t_ramp = abs(dv) / max_accel_m_s2
+        self.sample(0.0)
+
+    def sample(self, t_s: float) -> None:
+        t = max(t_s, 0.0)
+        self.j = 0.0
+        if t < self._t_ramp:
+            self.a = self._accel
+            self.v = self._v0 + self._accel * t
+            self.r = self._x0 + self._v0 * t + 0.5 * self._accel * t * t
+        else:
+            tr = self._t_ramp
+            self.a = 0.0
+            self.v = self._v
+            self.r = self._x0 + self._v0 * tr + 0.5 * self._accel * tr * tr + self._v * (t - tr)

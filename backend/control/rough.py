@@ -5,7 +5,8 @@ friction; a reference that starts without it runs ahead, and the table then lurc
 breakaway with a velocity error no linear loop can brake in time. So a move starts with a forced
 breakaway: the thrust is driven (with coil forcing) just above the estimated static friction, and
 raised while the table stays stuck. Once it slides, the reference is planned from where the table
-actually is and how fast it moves, and the IVSC tracks it to the target.
+actually is and how fast it moves, and the IVSC tracks it: a quintic to the target, the paper's
+triple-pole response, or a constant-velocity ramp for a continuous jog.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from dataclasses import dataclass
 from backend.control.forcing import CoilForcing
 from backend.control.ivsc import Ivsc
 from backend.control.model import NominalModel
-from backend.control.profile import QuinticProfile, TriplePoleProfile
+from backend.control.profile import Profile, QuinticProfile, RampProfile, TriplePoleProfile
 
 BREAKAWAY, TRACKING = 0, 1
 
@@ -43,9 +44,12 @@ class RoughMove:
         "_force_n",
         "_forcing",
         "_ivsc",
+        "_jog_v",
         "_model",
         "_phase",
+        "_profile",
         "_quintic",
+        "_ramp",
         "_start_m",
         "_t",
         "_target_m",
@@ -70,6 +74,9 @@ class RoughMove:
         )
         self._quintic = QuinticProfile()
         self._triple = TriplePoleProfile(tuning.profile_pole_rad_s)
+        self._ramp = RampProfile()
+        self._profile: Profile = self._quintic
+        self._jog_v = 0.0
         self._phase = BREAKAWAY
         self._dir = 1.0
         self._force_n = 0.0
@@ -87,12 +94,16 @@ class RoughMove:
 
     @property
     def reference_done(self) -> bool:
-        """The quintic reference has reached the target (never for the paper's triple pole)."""
+        """The quintic reference has reached the target (never for a triple pole or a jog)."""
         return (
             self._phase == TRACKING
-            and self._tune.profile != "triple-pole"
+            and self._profile is self._quintic
             and self._t >= self._quintic.duration_s
         )
+
+    @property
+    def reference_m(self) -> float:
+        return self._profile.r if self._phase == TRACKING else self._start_m
 
     def start(
         self,
@@ -101,7 +112,12 @@ class RoughMove:
         velocity_m_s: float,
         current_a: float,
         static_friction_n: float,
+        jog_velocity_m_s: float = 0.0,
     ) -> None:
+        """A move to target_m, or with jog_velocity_m_s != 0 a jog at that velocity."""
+        self._jog_v = jog_velocity_m_s
+        if jog_velocity_m_s != 0.0:
+            target_m = position_m + (1.0 if jog_velocity_m_s > 0.0 else -1.0)
         self._target_m = target_m
         self._start_m = position_m
         self._dir = 1.0 if target_m >= position_m else -1.0
@@ -114,14 +130,20 @@ class RoughMove:
 
     def _track(self, position_m: float, velocity_m_s: float, current_a: float) -> None:
         tune = self._tune
-        if tune.profile == "triple-pole":
+        if self._jog_v != 0.0:
+            v0 = velocity_m_s if velocity_m_s * self._jog_v > 0.0 else 0.0
+            self._ramp.plan(position_m, v0, self._jog_v, max(tune.max_accel_m_s2, 0.2))
+            self._profile = self._ramp
+        elif tune.profile == "triple-pole":
             self._triple.plan(position_m, self._target_m)
+            self._profile = self._triple
         else:
             d = self._target_m - position_m
             duration = QuinticProfile.duration(d, tune.max_speed_m_s, tune.max_accel_m_s2, 0.02)
             # A table already sliding toward the target keeps its speed into the plan.
             v0 = velocity_m_s if velocity_m_s * d > 0.0 else 0.0
             self._quintic.plan(position_m, v0, self._target_m, duration)
+            self._profile = self._quintic
         self._t = 0.0
         self._ivsc.start(0.0, 0.0, 0.0, self._dir, current_a)
         self._phase = TRACKING
@@ -144,7 +166,7 @@ class RoughMove:
                 v = self._forcing.update(steady)
                 limit = self._model.vcm_voltage_limit_v
                 return min(max(v, -limit), limit)
-        prof = self._quintic if tune.profile != "triple-pole" else self._triple
+        prof = self._profile
         prof.sample(self._t)
         self._t += self._dt
         return self._ivsc.update(

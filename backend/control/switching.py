@@ -37,6 +37,7 @@ class SwitchingController:
         "_friction_n",
         "_friction_w",
         "_ifc",
+        "_jogging",
         "_model",
         "_observer",
         "_rough",
@@ -59,6 +60,7 @@ class SwitchingController:
         self._friction_n = m.coulomb_friction_n
         self._friction_w = 0.0
         self._still = 0
+        self._jogging = False
         self.mode = IDLE
         self.target_m = 0.0
         self.vcm_voltage_v = 0.0
@@ -96,8 +98,32 @@ class SwitchingController:
         self.vcm_voltage_v = 0.0
         self.pulse_amplitude_v = 0.0
 
+    @property
+    def reference_m(self) -> float:
+        """Where the rough move's reference is now (the target in the other modes)."""
+        return self._rough.reference_m if self.mode == ROUGH else self.target_m
+
+    @property
+    def standstill(self) -> bool:
+        return self._still >= self._tune.standstill_ticks
+
+    def jog(self, velocity_m_s: float, position_m: float, current_a: float) -> None:
+        """Move at a velocity until the next set_target (which also ends the jog)."""
+        m = self._model
+        static = m.static_friction_n * self._friction_n / m.coulomb_friction_n
+        self._rough.start(position_m, position_m, self._observer.velocity, current_a, static,
+                          jog_velocity_m_s=velocity_m_s)
+        self._jogging = True
+        self.mode = ROUGH
+
+    def stop_point(self, max_decel_m_s2: float = 0.5) -> float:
+        """Where the table can come to rest from its present velocity."""
+        v = self._observer.velocity
+        return self._observer.position + v * abs(v) / (2.0 * max_decel_m_s2)
+
     def set_target(self, target_m: float, position_m: float, current_a: float) -> None:
         """A new target: rough if far or moving, else straight to precision."""
+        self._jogging = False
         self.target_m = target_m
         if (
             abs(target_m - position_m) < self._tune.switch_error_m
@@ -128,6 +154,12 @@ class SwitchingController:
         self.pulse_amplitude_v = 0.0
         if self.mode == ROUGH:
             self._learn_friction(v, current_a)
+            if self._jogging:
+                self.target_m = self._rough.reference_m
+                self.vcm_voltage_v = self._rough.update(
+                    obs.position, v, self._acceleration(v, current_a), current_a
+                )
+                return
             error = self.target_m - position_m
             # Within eps: switch at standstill (eq. 8), or as soon as the quintic reference has
             # ended, since near the target the friction feedforward can make the table hunt;
