@@ -134,6 +134,64 @@ def _scenario(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve(args: argparse.Namespace) -> int:
+    import ipaddress
+    import os
+    import socket
+    from pathlib import Path
+
+    import uvicorn
+
+    from backend.api.app import Settings, create_app
+    from backend.hardware.sim_stage import SimulatedStage
+
+    token = args.token or os.environ.get("PIEZO_CONSOLE_TOKEN") or None
+    try:
+        loopback = ipaddress.ip_address(args.host).is_loopback
+    except ValueError:
+        loopback = args.host == "localhost"
+    if not loopback and token is None:
+        raise _UsageError(
+            f"--host {args.host} is not a loopback address: set a token "
+            "(--token or PIEZO_CONSOLE_TOKEN) before serving on a network"
+        )
+    if not 0 <= args.port <= 65535:
+        raise _UsageError(f"--port must be 0..65535, got {args.port}")
+    if args.stage != "sim":
+        raise _UsageError(
+            f"--stage {args.stage}: only the built-in simulator ('sim') is "
+            "available; the device driver for tcp:// stages is not built yet"
+        )
+    params = _load_plant(args.plant)
+    data_dir = Path(args.data_dir)
+    try:
+        data_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise _UsageError(f"--data-dir {data_dir}: {exc.strerror}") from None
+    family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((args.host, args.port))
+    except OSError as exc:
+        raise _UsageError(f"cannot listen on {args.host}:{args.port}: {exc.strerror}") from None
+    sock.listen(128)
+    port = sock.getsockname()[1]
+    settings = Settings(
+        data_dir=data_dir, token=token, sensor_range_m=(params.sensor_min_m, params.sensor_max_m)
+    )
+    app = create_app(settings, lambda: SimulatedStage(params, seed=args.seed))
+    host = f"[{args.host}]" if family == socket.AF_INET6 else args.host
+    print(
+        f"piezo-console: console at http://{host}:{port}/  (API /api/v1, docs /docs; "
+        f"stage: simulator; data: {data_dir})",
+        flush=True,
+    )
+    config = uvicorn.Config(app, log_level="warning", lifespan="on", ws_ping_interval=20)
+    uvicorn.Server(config).run(sockets=[sock])
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="piezo-console", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -154,6 +212,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="LSODA relative tolerance for the comparison (default 1e-6)",
     )
     b_sim.set_defaults(run=_bench_sim)
+
+    serve = sub.add_parser("serve", help="the console on the simulated stage (default)")
+    serve.add_argument("--stage", default="sim", help="sim (default) or tcp://HOST:PORT")
+    serve.add_argument("--host", default="127.0.0.1", help="listen address (default loopback)")
+    serve.add_argument("--port", type=int, default=8000, help="port (default 8000; 0: any)")
+    serve.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")
+    serve.add_argument("--data-dir", default="data", help="recorded runs and audit log")
+    serve.add_argument("--token", help="bearer token for state changes (or PIEZO_CONSOLE_TOKEN)")
+    serve.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    serve.set_defaults(run=_serve)
 
     scen = sub.add_parser("scenario", help="run a scenario in simulated time (spec/metrics.md)")
     scen.add_argument("scenario", help="paper, random or moves")

@@ -111,8 +111,14 @@ class SwitchingController:
         """Move at a velocity until the next set_target (which also ends the jog)."""
         m = self._model
         static = m.static_friction_n * self._friction_n / m.coulomb_friction_n
-        self._rough.start(position_m, position_m, self._observer.velocity, current_a, static,
-                          jog_velocity_m_s=velocity_m_s)
+        self._rough.start(
+            position_m,
+            position_m,
+            self._observer.velocity,
+            current_a,
+            static,
+            jog_velocity_m_s=velocity_m_s,
+        )
         self._jogging = True
         self.mode = ROUGH
 

@@ -19,11 +19,15 @@ INJECTABLE = {
 class SimulatedStage(Stage):
     name = "simulator"
 
-    def __init__(self, params: StageParams | None = None, seed: int = 0,
-                 initial_position_m: float = 0.0) -> None:
+    def __init__(
+        self, params: StageParams | None = None, seed: int = 0, initial_position_m: float = 0.0
+    ) -> None:
         self.params = params or StageParams.reference()
         self._sim = SimStage(self.params, seed=seed, initial_position_m=initial_position_m)
         self._injected = StageFault.NONE
+        # Load the compiled physics now, not in the first control tick.
+        self._sim.advance(0.0)
+        _ = self._sim.pzt_voltage_v
 
     @property
     def time_s(self) -> float:

@@ -18,8 +18,13 @@ class AuditLog:
         self.path = path
 
     def record(self, client: str, command: str, result: str, **details: Any) -> None:
-        entry = {"time": time.time(), "client": client, "command": command, "result": result,
-                 **details}
+        entry = {
+            "time": time.time(),
+            "client": client,
+            "command": command,
+            "result": result,
+            **details,
+        }
         line = json.dumps(entry, default=str)
         with self._lock:
             if not self._file.closed:

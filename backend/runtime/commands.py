@@ -46,4 +46,10 @@ class InjectFault:
     client: str
 
 
-Command = Move | JogVelocity | JogStop | Stop | Estop | Reset | InjectFault
+@dataclass(frozen=True, slots=True)
+class SetController:
+    name: str
+    client: str
+
+
+Command = Move | JogVelocity | JogStop | Stop | Estop | Reset | InjectFault | SetController

@@ -13,8 +13,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-FIELDS = ("t_s", "position_um", "target_um", "true_position_um", "vcm_voltage_v",
-          "pzt_voltage_v", "coil_current_a", "u_eq_v", "delta_u_v")
+FIELDS = (
+    "t_s",
+    "position_um",
+    "target_um",
+    "true_position_um",
+    "vcm_voltage_v",
+    "pzt_voltage_v",
+    "coil_current_a",
+    "u_eq_v",
+    "delta_u_v",
+)
 MODES = ("idle", "rough", "precision", "holding", "jogging", "stopping", "fault", "estop")
 MODE_INDEX = {m: i for i, m in enumerate(MODES)}
 
@@ -26,9 +35,19 @@ class TelemetryRing:
         self._mode = np.zeros(capacity, dtype=np.int8)
         self.next_seq = 0  # sequence number the next sample will get
 
-    def append(self, t_s: float, position_um: float, target_um: float, true_position_um: float,
-               vcm_voltage_v: float, pzt_voltage_v: float, coil_current_a: float, u_eq_v: float,
-               delta_u_v: float, mode: int) -> None:
+    def append(
+        self,
+        t_s: float,
+        position_um: float,
+        target_um: float,
+        true_position_um: float,
+        vcm_voltage_v: float,
+        pzt_voltage_v: float,
+        coil_current_a: float,
+        u_eq_v: float,
+        delta_u_v: float,
+        mode: int,
+    ) -> None:
         i = self.next_seq % self.capacity
         d = self._data
         d["t_s"][i] = t_s

@@ -1,0 +1,86 @@
+"""The app factory: the lifespan builds the console service (stage, control loop, recorder,
+audit log) and the telemetry hub, hangs them on app.state, and tears them down with the drives at
+zero. One uvicorn worker only: a second would start a second control loop on the same stage."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from fastapi import FastAPI, Request, status
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from backend.api.hub import TelemetryHub
+from backend.api.routers import config, health, jog, lease, motion, moves, runs, sim, state
+from backend.api.routers import telemetry as telemetry_router
+from backend.hardware.stage import Stage
+from backend.runtime.service import ConsoleService, InvalidInput, Refused
+
+PREFIX = "/api/v1"
+
+
+@dataclass(frozen=True, slots=True)
+class Settings:
+    data_dir: Path
+    token: str | None = None
+    sensor_range_m: tuple[float, float] = (-10e-6, 490e-6)
+
+
+def create_app(settings: Settings, make_stage: Callable[[], Stage]) -> FastAPI:
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        service = ConsoleService(make_stage(), settings.data_dir, settings.sensor_range_m)
+        hub = TelemetryHub(service.ring)
+        app.state.console = service
+        app.state.hub = hub
+        app.state.token = settings.token
+        service.start()
+        hub.start(asyncio.get_running_loop())
+        try:
+            yield
+        finally:
+            hub.close()
+            service.close()
+
+    app = FastAPI(
+        title="piezo-vcm-console",
+        version="0.1.0",
+        lifespan=lifespan,
+        description="Operator console for the combined piezo-VCM nanopositioning stage.",
+    )
+
+    @app.exception_handler(InvalidInput)
+    async def invalid(_: Request, exc: InvalidInput) -> JSONResponse:
+        return JSONResponse(
+            status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+            content={
+                "detail": [{"loc": ["body", exc.field], "msg": str(exc), "type": "value_error"}]
+            },
+        )
+
+    @app.exception_handler(RequestValidationError)
+    async def validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+        # The echoed input may be NaN or infinity, which JSON cannot carry: name it in words.
+        errors = [
+            {
+                "loc": list(e.get("loc", ())),
+                "msg": e.get("msg", ""),
+                "type": e.get("type", "value_error"),
+            }
+            for e in exc.errors()
+        ]
+        return JSONResponse(
+            status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, content={"detail": errors}
+        )
+
+    @app.exception_handler(Refused)
+    async def refused(_: Request, exc: Refused) -> JSONResponse:
+        return JSONResponse(status_code=status.HTTP_409_CONFLICT, content={"detail": str(exc)})
+
+    for module in (health, state, moves, jog, motion, config, runs, lease, sim, telemetry_router):
+        app.include_router(module.router, prefix=PREFIX)
+    return app
