@@ -105,6 +105,16 @@ def _bench_control(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_server(args: argparse.Namespace) -> int:
+    from backend.benchmarks.server import format_table, run_bench
+
+    if not 1 <= args.clients <= 200 or not 5 <= args.seconds <= 3600:
+        raise _UsageError("--clients must be 1..200 and --seconds 5..3600")
+    result = run_bench(args.clients, args.seconds)
+    _print_json_or_table(result, args.json, format_table(result))
+    return 0
+
+
 def _scenario(args: argparse.Namespace) -> int:
     from backend.scenario import command
 
@@ -246,6 +256,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="random moves per robustness plant (default 50)",
     )
     b_ctl.set_defaults(run=_bench_control)
+
+    b_srv = bench_sub.add_parser("server", help="the console under many WebSocket clients")
+    b_srv.add_argument("--json", action="store_true", help="print one JSON object")
+    b_srv.add_argument("--clients", type=int, default=20, help="WebSocket clients (default 20)")
+    b_srv.add_argument("--seconds", type=float, default=60.0, help="run length (default 60)")
+    b_srv.set_defaults(run=_bench_server)
 
     ident = sub.add_parser("identify", help="identify the VCM parameters (paper Sec. VI.A)")
     ident.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")

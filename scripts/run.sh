@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Set up, then run the main job on the simulated stage. Until the console server lands this is
-# the simulator benchmark: a 5 s drive pattern, speed and accuracy against scipy references.
+# Set up, then start the console on the simulated stage. It prints its address; Ctrl-C stops it
+# (drives to zero, recorder closed). Arguments go to `piezo-console serve` (e.g. --port 8080).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-exec .venv/bin/piezo-console bench sim "$@"
+exec .venv/bin/piezo-console serve "$@"
