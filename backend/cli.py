@@ -231,6 +231,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--data-dir", default="data", help="recorded runs and audit log")
     serve.add_argument("--token", help="bearer token for state changes (or PIEZO_CONSOLE_TOKEN)")
     serve.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    serve.add_argument("--no-viser", action="store_true", help="no 3D scene server")
     serve.set_defaults(run=_serve)
 
     scen = sub.add_parser("scenario", help="run a scenario in simulated time (spec/metrics.md)")

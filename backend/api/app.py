@@ -28,6 +28,7 @@ class Settings:
     data_dir: Path
     token: str | None = None
     sensor_range_m: tuple[float, float] = (-10e-6, 490e-6)
+    viser: bool = True  # the 3D scene, on loopback; off for headless test servers
 
 
 def create_app(settings: Settings, make_stage: Callable[[], Stage]) -> FastAPI:
@@ -40,9 +41,18 @@ def create_app(settings: Settings, make_stage: Callable[[], Stage]) -> FastAPI:
         app.state.token = settings.token
         service.start()
         hub.start(asyncio.get_running_loop())
+        scene = None
+        if settings.viser:
+            from backend.viz.scene import StageScene
+
+            scene = StageScene(service.loop)
+            scene.start()
+        app.state.scene = scene
         try:
             yield
         finally:
+            if scene is not None:
+                scene.close()
             hub.close()
             service.close()
 

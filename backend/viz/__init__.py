@@ -1,0 +1,1 @@
+"""The viser 3D scene of the stage: it displays, it never commands."""

@@ -1,0 +1,125 @@
+"""The stage in 3D: base with its V-groove, table, PZT block, VCM body and shaft, sensor probe and
+the target marker, moving live with the stage and coloured by mode.
+
+The table's displacement is magnified (shown in the scene's label) so that micrometres are
+visible on a part 130 mm long. viser listens on loopback only; the scene is updated at 30 Hz from
+the control loop's latest snapshot by a thread of its own, in one atomic batch per frame.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import viser
+
+from backend.runtime.loop import ControlLoop
+
+MAGNIFICATION = 100.0  # scene mm per stage mm
+FRAME_S = 1.0 / 30.0
+MODE_COLOURS = {
+    "idle": (150, 150, 150),
+    "rough": (70, 130, 220),
+    "precision": (240, 160, 40),
+    "holding": (60, 180, 90),
+    "jogging": (120, 90, 220),
+    "stopping": (200, 200, 60),
+    "fault": (220, 50, 50),
+    "estop": (220, 0, 0),
+}
+M = 1e-3  # scene units are metres; dimensions below in mm
+
+
+class StageScene:
+    def __init__(self, loop: ControlLoop, host: str = "127.0.0.1", port: int = 0) -> None:
+        self.loop = loop
+        self.server = viser.ViserServer(
+            host=host, port=port, label="piezo-vcm stage", verbose=False
+        )
+        scene = self.server.scene
+        scene.add_box(
+            "/base",
+            color=(90, 90, 100),
+            dimensions=(260 * M, 60 * M, 20 * M),
+            position=(60 * M, 0.0, -10 * M),
+        )
+        scene.add_box(
+            "/base/groove",
+            color=(60, 60, 70),
+            dimensions=(200 * M, 12 * M, 2 * M),
+            position=(60 * M, 0.0, 1 * M),
+        )
+        scene.add_box(
+            "/vcm",
+            color=(40, 40, 40),
+            dimensions=(50 * M, 40 * M, 40 * M),
+            position=(-60 * M, 0.0, 20 * M),
+        )
+        self.shaft = scene.add_box(
+            "/shaft",
+            color=(180, 180, 190),
+            dimensions=(40 * M, 8 * M, 8 * M),
+            position=(-25 * M, 0, 20 * M),
+        )
+        self.pzt = scene.add_box(
+            "/pzt",
+            color=(200, 120, 60),
+            dimensions=(20 * M, 12 * M, 12 * M),
+            position=(5 * M, 0.0, 20 * M),
+        )
+        self.table = scene.add_box(
+            "/table",
+            color=MODE_COLOURS["idle"],
+            dimensions=(130 * M, 35 * M, 25 * M),
+            position=(80 * M, 0.0, 12.5 * M),
+        )
+        scene.add_box(
+            "/probe",
+            color=(220, 220, 230),
+            dimensions=(10 * M, 10 * M, 30 * M),
+            position=(160 * M, 0.0, 20 * M),
+        )
+        self.target = scene.add_box(
+            "/target",
+            color=(255, 0, 255),
+            dimensions=(1 * M, 40 * M, 1 * M),
+            position=(145 * M, 0, 26 * M),
+            visible=False,
+        )
+        self.label = scene.add_label(
+            "/label", f"displacement x{MAGNIFICATION:g}", position=(60 * M, -40 * M, 40 * M)
+        )
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="viser-scene", daemon=True)
+
+    @property
+    def port(self) -> int:
+        return int(self.server.get_port())
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.server.stop()
+
+    def _run(self) -> None:
+        last_mode = ""
+        while not self._stop.wait(FRAME_S):
+            s = self.loop.snapshot
+            x = (s.position_um if s.position_um == s.position_um else 0.0) * 1e-6 * MAGNIFICATION
+            with self.server.atomic():
+                self.table.position = (80 * M + x, 0.0, 12.5 * M)
+                self.pzt.position = (5 * M + x, 0.0, 20 * M)
+                self.shaft.position = (-25 * M + x, 0.0, 20 * M)
+                if s.target_um == s.target_um:
+                    self.target.visible = True
+                    self.target.position = (
+                        145 * M + s.target_um * 1e-6 * MAGNIFICATION,
+                        0.0,
+                        26 * M,
+                    )
+                if s.mode != last_mode:
+                    self.table.color = MODE_COLOURS.get(s.mode, (150, 150, 150))
+                    self.label.text = f"{s.mode} - displacement x{MAGNIFICATION:g}"
+                    last_mode = s.mode
