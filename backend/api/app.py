@@ -10,9 +10,10 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from fastapi import FastAPI, Request, status
+from fastapi import FastAPI, HTTPException, Request, status
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.staticfiles import StaticFiles
 
 from backend.api.hub import TelemetryHub
 from backend.api.routers import config, health, jog, lease, motion, moves, runs, sim, state
@@ -21,6 +22,7 @@ from backend.hardware.stage import Stage
 from backend.runtime.service import ConsoleService, InvalidInput, Refused
 
 PREFIX = "/api/v1"
+FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
 
 
 @dataclass(frozen=True, slots=True)
@@ -29,6 +31,7 @@ class Settings:
     token: str | None = None
     sensor_range_m: tuple[float, float] = (-10e-6, 490e-6)
     viser: bool = True  # the 3D scene, on loopback; off for headless test servers
+    frontend_dir: Path = FRONTEND_DIR
 
 
 def create_app(settings: Settings, make_stage: Callable[[], Stage]) -> FastAPI:
@@ -93,4 +96,30 @@ def create_app(settings: Settings, make_stage: Callable[[], Stage]) -> FastAPI:
 
     for module in (health, state, moves, jog, motion, config, runs, lease, sim, telemetry_router):
         app.include_router(module.router, prefix=PREFIX)
+    _mount_frontend(app, settings.frontend_dir)
     return app
+
+
+def _mount_frontend(app: FastAPI, frontend: Path) -> None:
+    """The browser console at /, its script and styles, and uPlot from node_modules (installed
+    by scripts/setup.sh from the npm registry; never committed)."""
+    index = frontend / "index.html"
+    uplot = frontend / "node_modules" / "uplot" / "dist"
+
+    @app.get("/", include_in_schema=False)
+    def page() -> FileResponse:
+        if not index.is_file() or not uplot.is_dir():
+            raise HTTPException(
+                status.HTTP_503_SERVICE_UNAVAILABLE,
+                "the browser console is not installed: run scripts/setup.sh",
+            )
+        return FileResponse(index, media_type="text/html")
+
+    @app.get("/favicon.ico", include_in_schema=False)
+    def favicon() -> Response:
+        return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+    if (frontend / "src").is_dir():
+        app.mount("/static", StaticFiles(directory=frontend / "src"), name="static")
+    if uplot.is_dir():
+        app.mount("/vendor/uplot", StaticFiles(directory=uplot), name="uplot")

@@ -69,8 +69,10 @@ class TelemetryHub:
                     "vcm_voltage_v": round(float(v), 5),
                     "pzt_voltage_v": round(float(z), 3),
                     "mode": MODES[int(m)],
+                    "u_eq_v": round(float(ue), 4),
+                    "delta_u_v": round(float(du), 4),
                 }
-                for s, t, p, g, v, z, m in zip(
+                for s, t, p, g, v, z, m, ue, du in zip(
                     cols["seq"],
                     cols["t_s"],
                     cols["position_um"],
@@ -78,6 +80,8 @@ class TelemetryHub:
                     cols["vcm_voltage_v"],
                     cols["pzt_voltage_v"],
                     cols["mode"],
+                    cols["u_eq_v"],
+                    cols["delta_u_v"],
                     strict=True,
                 )
             ]
