@@ -16,7 +16,18 @@ from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from backend.api.hub import TelemetryHub
-from backend.api.routers import config, health, jog, lease, motion, moves, runs, sim, state
+from backend.api.routers import (
+    config,
+    health,
+    jog,
+    lease,
+    motion,
+    moves,
+    runs,
+    sim,
+    state,
+    viser_proxy,
+)
 from backend.api.routers import telemetry as telemetry_router
 from backend.hardware.stage import Stage
 from backend.runtime.service import ConsoleService, InvalidInput, Refused
@@ -96,6 +107,7 @@ def create_app(settings: Settings, make_stage: Callable[[], Stage]) -> FastAPI:
 
     for module in (health, state, moves, jog, motion, config, runs, lease, sim, telemetry_router):
         app.include_router(module.router, prefix=PREFIX)
+    app.include_router(viser_proxy.router)
     _mount_frontend(app, settings.frontend_dir)
     return app
 

@@ -36,6 +36,11 @@ class StageScene:
             host=host, port=port, label="piezo-vcm stage", verbose=False
         )
         scene = self.server.scene
+        camera = self.server.initial_camera
+        camera.position = (0.10, -0.32, 0.20)
+        camera.look_at = (0.05, 0.0, 0.0)
+        camera.up = (0.0, 0.0, 1.0)
+        self.server.gui.configure_theme(control_layout="collapsible", show_logo=False)
         scene.add_box(
             "/base",
             color=(90, 90, 100),

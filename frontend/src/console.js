@@ -237,4 +237,8 @@ setInterval(() => {
   plots.drives.setData([t, ordered(hist.vcm), ordered(hist.pzt)]);
   plots.ivsc.setData([t, ordered(hist.ueq), ordered(hist.du)]);
 }, 50);
+// The 3D scene, through this server's own port (/viser/), when the server runs one.
+api("GET", "/scene").then((s) => {
+  if (s.viser_port) { $("scene").src = "/viser/"; $("scene-panel").hidden = false; }
+}).catch(() => {});
 window.__console = { plots, hist };
