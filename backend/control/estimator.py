@@ -92,9 +92,10 @@ def _observer_gains(a: np.ndarray, c: np.ndarray, pole: float) -> np.ndarray:
     phi = np.zeros_like(a)
     for k, ck in enumerate(coeffs):
         phi += ck * np.linalg.matrix_power(a, n - k)
-    # A (I - L C): observability of (A, C A) gives A L; solve for L.
+    # A (I - L C) = A - (A L) C... written as A - L' (C A) with L' = A L: Ackermann on the
+    # pair (A, C A) gives L' directly, and the correction L of the filter form is L'.
     obs = np.vstack([c @ np.linalg.matrix_power(a, k + 1) for k in range(n)])
     e_n = np.zeros(n)
     e_n[-1] = 1.0
-    a_l = phi @ np.linalg.solve(obs, e_n)
-    return np.linalg.solve(a, a_l)
+    gains: np.ndarray = phi @ np.linalg.solve(obs, e_n)
+    return gains

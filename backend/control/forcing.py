@@ -25,5 +25,6 @@ class CoilForcing:
 
     def update(self, steady_v: float) -> float:
         """One sample: the voltage to apply for a current that should reach steady_v / R."""
+        out = self._state + self._gain * (steady_v - self._state)
         self._state += (steady_v - self._state) * self._rate
-        return self._state + self._gain * (steady_v - self._state)
+        return out

@@ -28,6 +28,8 @@ class NominalModel:
     vcm_voltage_limit_v: float
     pzt_voltage_max_v: float
     sensor_resolution_m: float
+    sensor_min_m: float
+    sensor_max_m: float
 
     @classmethod
     def from_params(cls, p: StageParams) -> NominalModel:
@@ -46,6 +48,8 @@ class NominalModel:
             vcm_voltage_limit_v=p.vcm_dac_range_v * p.vcm_amplifier_gain,
             pzt_voltage_max_v=p.pzt_dac_range_v * p.pzt_amplifier_gain,
             sensor_resolution_m=p.sensor_resolution_m,
+            sensor_min_m=p.sensor_min_m,
+            sensor_max_m=p.sensor_max_m,
         )
 
     @classmethod
