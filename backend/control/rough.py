@@ -185,12 +185,16 @@ class RoughMove:
                 limit = self._model.vcm_voltage_limit_v
                 return min(max(v, -limit), limit)
         prof = self._profile
-        if (self._final_m is not None and self._t >= self._quintic.duration_s
-                and abs(velocity_m_s) < FINAL_SPEED_M_S):
+        if (
+            self._final_m is not None
+            and self._t >= self._quintic.duration_s
+            and abs(velocity_m_s) < FINAL_SPEED_M_S
+        ):
             final, self._final_m = self._final_m, None
             self._target_m = final
-            duration = QuinticProfile.duration(final - position_m, FINAL_SPEED_M_S,
-                                               tune.max_accel_m_s2, 0.02)
+            duration = QuinticProfile.duration(
+                final - position_m, FINAL_SPEED_M_S, tune.max_accel_m_s2, 0.02
+            )
             self._quintic.plan(position_m, 0.0, final, duration)
             self._t = 0.0
             self._ivsc.start(0.0, 0.0, 0.0, self._dir, current_a)
