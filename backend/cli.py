@@ -147,6 +147,7 @@ def _scenario(args: argparse.Namespace) -> int:
 def _serve(args: argparse.Namespace) -> int:
     import ipaddress
     import os
+    import signal
     import socket
     from pathlib import Path
 
@@ -188,7 +189,10 @@ def _serve(args: argparse.Namespace) -> int:
     sock.listen(128)
     port = sock.getsockname()[1]
     settings = Settings(
-        data_dir=data_dir, token=token, sensor_range_m=(params.sensor_min_m, params.sensor_max_m)
+        data_dir=data_dir,
+        token=token,
+        sensor_range_m=(params.sensor_min_m, params.sensor_max_m),
+        viser=not args.no_viser,
     )
     app = create_app(settings, lambda: SimulatedStage(params, seed=args.seed))
     host = f"[{args.host}]" if family == socket.AF_INET6 else args.host
@@ -198,7 +202,12 @@ def _serve(args: argparse.Namespace) -> int:
         flush=True,
     )
     config = uvicorn.Config(app, log_level="warning", lifespan="on", ws_ping_interval=20)
+    # uvicorn shuts down cleanly on SIGTERM/SIGINT, then re-raises the signal against the
+    # handlers it found; with these no-op handlers the clean shutdown ends in exit status 0.
+    signal.signal(signal.SIGTERM, lambda *_: None)
+    signal.signal(signal.SIGINT, lambda *_: None)
     uvicorn.Server(config).run(sockets=[sock])
+    print("piezo-console: stopped, drives at zero", flush=True)
     return 0
 
 

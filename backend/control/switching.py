@@ -19,6 +19,7 @@ from backend.control.rough import RoughMove, RoughTuning
 
 IDLE, ROUGH, PRECISION, HOLDING = "idle", "rough", "precision", "holding"
 DT_S = 1e-3
+HOLD_TOLERANCE_M = 10e-9 * (1 + 1e-6)
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,7 +191,10 @@ class SwitchingController:
             ifc.update(self.target_m, position_m, self._still >= tune.standstill_ticks)
             self.vcm_voltage_v = ifc.vcm_voltage_v
             self.pulse_amplitude_v = ifc.pulse_amplitude_v
-            self.mode = HOLDING if ifc.locked else PRECISION
+            # Once in position, fine trims within the tolerance keep it holding: precision is
+            # re-entered only when the table is disturbed beyond it.
+            within = abs(self.target_m - position_m) <= HOLD_TOLERANCE_M
+            self.mode = HOLDING if ifc.locked or (self.mode == HOLDING and within) else PRECISION
             if abs(self.target_m - position_m) >= 2.0 * tune.switch_error_m:
                 self._enter_rough(position_m, current_a)  # disturbed far away: start over
 

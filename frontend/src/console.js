@@ -96,6 +96,22 @@ function startContinuous(sign) {
   ws.onopen = () => { send(); hold && (hold.renew = setInterval(send, RENEW_MS)); };
   ws.onmessage = (m) => { const d = JSON.parse(m.data); if (d.error) say(d.error); };
 }
+function abortJog() {
+  // Stop and e-stop end a hold-to-jog for good: no tweak, no renewal that would restart it.
+  // Resolves once the jog socket has closed, so a renewal still in flight cannot arrive after
+  // the stop (at most 300 ms).
+  if (!hold) return Promise.resolve();
+  const h = hold; hold = null;
+  clearTimeout(h.timer);
+  clearInterval(h.renew);
+  if (!h.socket || h.socket.readyState === WebSocket.CLOSED) return Promise.resolve();
+  return new Promise((done) => {
+    h.socket.addEventListener("close", () => done());
+    setTimeout(done, 300);
+    h.socket.close();
+  });
+}
+function stopNow() { abortJog().then(() => command("POST", "/stop")); }
 function jogRelease() {
   if (!hold) return;
   const h = hold; hold = null;
@@ -118,7 +134,7 @@ window.addEventListener("blur", jogRelease);
 document.addEventListener("visibilitychange", () => { if (document.hidden) jogRelease(); });
 document.addEventListener("keydown", (e) => {
   if (e.target.tagName === "INPUT" || e.target.tagName === "SELECT") return;
-  if (e.key === "Escape") { command("POST", "/stop"); e.preventDefault(); return; }
+  if (e.key === "Escape") { stopNow(); e.preventDefault(); return; }
   if (e.repeat) return;
   if (e.key === "ArrowRight" || e.key === "ArrowUp") { jogPress(1); e.preventDefault(); }
   if (e.key === "ArrowLeft" || e.key === "ArrowDown") { jogPress(-1); e.preventDefault(); }
@@ -128,8 +144,9 @@ document.addEventListener("keyup", (e) => {
 });
 
 // --- safety and access -----------------------------------------------------------------------
-$("stop").onclick = () => command("POST", "/stop");
-$("estop").onclick = () => command("POST", "/estop");
+$("stop").onclick = stopNow;
+// E-stop goes out at once; the loop ignores any jog command while e-stopped.
+$("estop").onclick = () => { command("POST", "/estop"); abortJog(); };
 $("reset").onclick = () => command("POST", "/reset");
 $("lease-take").onclick = () => command("POST", "/lease/takeover");
 $("lease-release").onclick = () => command("DELETE", "/lease");

@@ -1,0 +1,249 @@
+"""Real console servers for the API tests: `piezo-console serve` as a subprocess on 127.0.0.1.
+
+Each server is started with `--port 0`; the port is read from the one address line it prints
+once it listens. Teardown sends SIGTERM and waits, and kills the process only if it hangs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+ADDRESS = re.compile(r"^piezo-console: console at http://127\.0\.0\.1:(\d+)/")
+START_TIMEOUT_S = 60.0
+STOP_TIMEOUT_S = 15.0
+CLIENT_ID = "operator"
+REST_MODES = ("idle", "holding")
+# "Within 10 nm" as the loop judges it (one sensor step), whatever the float rounding.
+TOLERANCE_NM = 10.0 * (1 + 1e-6)
+TOLERANCE_UM = TOLERANCE_NM * 1e-3
+MODES = ("idle", "rough", "precision", "holding", "jogging", "stopping", "fault", "estop")
+
+
+class Server:
+    """One `piezo-console serve` process and what it printed."""
+
+    def __init__(self, data_dir: Path, *extra: str) -> None:
+        self.data_dir = data_dir
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        env = {k: v for k, v in os.environ.items() if k != "PIEZO_CONSOLE_TOKEN"}
+        env["PYTHONUNBUFFERED"] = "1"
+        args = [sys.executable, "-m", "backend.cli", "serve", "--port", "0"]
+        args += ["--data-dir", str(data_dir), *extra]
+        self.proc = subprocess.Popen(
+            args,
+            cwd=REPO,
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        self.stdout: list[str] = []
+        self.stderr: list[str] = []
+        self._lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
+        assert self.proc.stdout is not None and self.proc.stderr is not None
+        self._readers = [
+            threading.Thread(target=self._drain, args=(self.proc.stdout, self.stdout, True)),
+            threading.Thread(target=self._drain, args=(self.proc.stderr, self.stderr, False)),
+        ]
+        for t in self._readers:
+            t.daemon = True
+            t.start()
+        self.port = self._wait_for_address()
+        self.base_url = f"http://127.0.0.1:{self.port}"
+        self.ws_url = f"ws://127.0.0.1:{self.port}"
+
+    def _drain(self, stream: Any, into: list[str], announce: bool) -> None:
+        for line in stream:
+            into.append(line)
+            if announce:
+                self._lines.put(line)
+        if announce:
+            self._lines.put(None)
+
+    def _wait_for_address(self) -> int:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.kill()
+                raise AssertionError(f"no address line within {START_TIMEOUT_S} s: {self.log()}")
+            try:
+                line = self._lines.get(timeout=left)
+            except queue.Empty:
+                continue
+            if line is None:
+                self.proc.wait(STOP_TIMEOUT_S)
+                self._close_streams()
+                raise AssertionError(f"server exited before listening: {self.log()}")
+            match = ADDRESS.match(line)
+            if match:
+                return int(match.group(1))
+
+    def log(self) -> str:
+        return f"stdout={''.join(self.stdout)!r} stderr={''.join(self.stderr)!r}"
+
+    def client(self, client_id: str | None = CLIENT_ID, **headers: str) -> httpx.Client:
+        if client_id is not None:
+            headers["X-Client-Id"] = client_id
+        return httpx.Client(base_url=f"{self.base_url}/api/v1", headers=headers, timeout=10.0)
+
+    @property
+    def running(self) -> bool:
+        return self.proc.poll() is None
+
+    def terminate(self, timeout_s: float = STOP_TIMEOUT_S) -> int:
+        """SIGTERM and wait; SIGKILL if it does not exit in time. Returns the exit status."""
+        if self.running:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        self.proc.wait()
+        self._close_streams()
+        return self.proc.returncode
+
+    def kill(self) -> int:
+        if self.running:
+            self.proc.kill()
+        self.proc.wait()
+        self._close_streams()
+        return self.proc.returncode
+
+    def _close_streams(self) -> None:
+        for t in self._readers:
+            t.join(5.0)
+        for stream in (self.proc.stdout, self.proc.stderr):
+            if stream is not None and not stream.closed:
+                stream.close()
+
+    def audit(self) -> list[dict[str, Any]]:
+        path = self.data_dir / "audit.jsonl"
+        lines = path.read_text(encoding="utf-8").splitlines()
+        return [json.loads(line) for line in lines if line.strip()]
+
+
+# --- helpers the tests share ------------------------------------------------------------------
+def get_state(client: httpx.Client) -> dict[str, Any]:
+    response = client.get("/state")
+    assert response.status_code == 200, response.text
+    state: dict[str, Any] = response.json()
+    return state
+
+
+def wait_for_state(
+    client: httpx.Client,
+    predicate: Callable[[dict[str, Any]], bool],
+    timeout_s: float,
+    what: str,
+) -> dict[str, Any]:
+    """Poll GET /state until predicate holds; fail with the last state after timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        state = get_state(client)
+        if predicate(state):
+            return state
+        if time.monotonic() > deadline:
+            raise AssertionError(f"not {what} within {timeout_s} s; last state {state}")
+        time.sleep(0.01)
+
+
+def wait_for_move(client: httpx.Client, move_id: str, timeout_s: float = 10.0) -> dict[str, Any]:
+    """Poll GET /moves/{id} until the move finished and, if it settled, its metrics are in."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        response = client.get(f"/moves/{move_id}")
+        assert response.status_code == 200, response.text
+        record: dict[str, Any] = response.json()
+        finished = record["status"] not in ("queued", "moving")
+        if finished and (record["status"] != "settled" or record["metrics"] is not None):
+            return record
+        if time.monotonic() > deadline:
+            raise AssertionError(f"move {move_id} not finished within {timeout_s} s: {record}")
+        time.sleep(0.02)
+
+
+def move(client: httpx.Client, **body: float) -> str:
+    response = client.post("/move", json=body)
+    assert response.status_code == 202, response.text
+    move_id: str = response.json()["move_id"]
+    return move_id
+
+
+def move_and_settle(client: httpx.Client, **body: float) -> dict[str, Any]:
+    record = wait_for_move(client, move(client, **body))
+    assert record["status"] == "settled", record
+    return record
+
+
+def bring_to_rest(client: httpx.Client) -> dict[str, Any]:
+    """Whatever the last test left: clear an e-stop or fault, stop, and wait for rest."""
+    state = get_state(client)
+    if state["mode"] in ("estop", "fault"):
+        assert client.post("/reset").status_code == 202
+        state = wait_for_state(client, lambda s: s["mode"] == "idle", 5.0, "idle after reset")
+    if state["mode"] not in REST_MODES:
+        assert client.post("/stop").status_code == 202
+    return wait_for_state(client, lambda s: s["mode"] in REST_MODES, 10.0, "at rest")
+
+
+# --- fixtures ---------------------------------------------------------------------------------
+@pytest.fixture
+def start_server() -> Iterator[Callable[..., Server]]:
+    """Start servers on a given data dir (fresh state); all are stopped at teardown."""
+    started: list[Server] = []
+
+    def start(data_dir: Path, *extra: str) -> Server:
+        server = Server(data_dir, *extra)
+        started.append(server)
+        return server
+
+    yield start
+    for server in started:
+        server.terminate()
+
+
+@pytest.fixture
+def server(start_server: Callable[..., Server], tmp_path: Path) -> Server:
+    """A fresh server of its own, for tests that need a known state from the start."""
+    return start_server(tmp_path)
+
+
+@pytest.fixture
+def token_server(start_server: Callable[..., Server], tmp_path: Path) -> Server:
+    return start_server(tmp_path, "--token", "secret")
+
+
+@pytest.fixture(scope="session")
+def shared_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """One server for the tests that leave it at rest: they share its startup cost."""
+    server = Server(tmp_path_factory.mktemp("shared-console"))
+    yield server
+    server.terminate()
+
+
+@pytest.fixture
+def api(shared_server: Server) -> Iterator[httpx.Client]:
+    """A client of the shared server (as 'operator'), the stage at rest and the default config."""
+    with shared_server.client() as client:
+        bring_to_rest(client)
+        defaults = {"soft_min_um": -5.0, "soft_max_um": 485.0, "tolerance_nm": 10.0}
+        response = client.patch("/config", json=defaults)
+        assert response.status_code == 200, response.text
+        yield client

@@ -1,0 +1,135 @@
+"""The server process as an operator runs it: crash recovery of recorded runs, a clean stop on
+SIGTERM, the API docs, and the refusal to serve a network without a token."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.api.conftest import REPO, Server, get_state
+
+COLUMNS = {"t_s", "target_um", "position_um", "vcm_voltage_v", "pzt_voltage_v", "mode"}
+
+
+def _jog_until(client: httpx.Client, seconds: float) -> dict[str, object]:
+    """Keep a continuous jog going for about `seconds`; return the state seen last."""
+    end = None
+    while True:
+        response = client.post("/jog/continuous", json={"velocity_um_s": 40.0})
+        assert response.status_code == 202, response.text
+        end = end or time.monotonic() + seconds
+        time.sleep(0.1)
+        state = get_state(client)
+        assert state["mode"] == "jogging", state
+        if time.monotonic() >= end:
+            return state
+
+
+def test_a_run_cut_by_sigkill_is_listed_as_interrupted_and_readable(
+    start_server: Callable[..., Server], tmp_path: Path
+) -> None:
+    first = start_server(tmp_path)
+    with first.client() as client:
+        _jog_until(client, 1.5)
+        last_seen = get_state(client)
+        first.kill()
+    assert last_seen["mode"] == "jogging"
+
+    second = start_server(tmp_path)
+    with second.client() as client:
+        runs = client.get("/runs").json()
+        assert len(runs) == 1, runs
+        run = runs[0]
+        assert run["status"] == "interrupted"
+        response = client.get(f"/runs/{run['run_id']}/telemetry.csv")
+        assert response.status_code == 200
+        assert response.headers["content-type"].startswith("text/csv")
+    rows = list(csv.DictReader(io.StringIO(response.text)))
+    assert rows and set(rows[0]) >= COLUMNS
+    assert all(None not in row and None not in row.values() for row in rows), "a cut row"
+    times = [float(row["t_s"]) for row in rows]
+    assert times == sorted(times)
+    assert abs(times[-1] - float(last_seen["time_s"])) <= 1.0
+    assert "jogging" in {row["mode"] for row in rows}
+    positions = [float(row["position_um"]) for row in rows if row["mode"] == "jogging"]
+    assert positions[-1] - positions[0] > 20.0  # the jog is in the record
+
+
+def _terminated_mid_jog(start_server: Callable[..., Server], data_dir: Path) -> tuple[Server, int]:
+    server = start_server(data_dir)
+    with server.client() as client:
+        _jog_until(client, 0.6)
+    returncode = server.terminate()
+    return server, returncode
+
+
+def test_sigterm_closes_the_recorder_and_logs_the_stop(
+    start_server: Callable[..., Server], tmp_path: Path
+) -> None:
+    server, returncode = _terminated_mid_jog(start_server, tmp_path)
+    assert returncode in (0, -15), server.log()  # not killed for hanging
+    audit = server.audit()
+    assert (audit[-1]["client"], audit[-1]["command"]) == ("server", "stop")
+    assert (audit[0]["client"], audit[0]["command"]) == ("server", "start")
+    metas = list((tmp_path / "runs").glob("*/meta.json"))
+    assert len(metas) == 1
+    meta = json.loads(metas[0].read_text(encoding="utf-8"))
+    assert meta["ended_wall"] is not None and meta["ended_wall"] >= meta["started_wall"]
+    rows = (metas[0].parent / "telemetry.csv").read_text(encoding="utf-8").splitlines()
+    assert len(rows) > 500 and rows[-1].count(",") == rows[0].count(",")
+
+
+def test_sigterm_exits_with_status_0(start_server: Callable[..., Server], tmp_path: Path) -> None:
+    server, returncode = _terminated_mid_jog(start_server, tmp_path)
+    assert returncode == 0, server.log()
+
+
+def test_docs_page_and_openapi_list_the_api(shared_server: Server) -> None:
+    with httpx.Client(base_url=shared_server.base_url, timeout=10.0) as client:
+        docs = client.get("/docs")
+        assert docs.status_code == 200
+        assert docs.headers["content-type"].startswith("text/html")
+        assert "swagger" in docs.text.lower() and "openapi.json" in docs.text
+        spec = client.get("/openapi.json").json()
+    paths = spec["paths"]
+    assert "post" in paths["/api/v1/move"]
+    for path in ("/api/v1/state", "/api/v1/config", "/api/v1/runs", "/api/v1/jog/continuous"):
+        assert path in paths
+
+
+def test_serving_a_network_address_without_a_token_exits_2_before_binding(
+    tmp_path: Path,
+) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "PIEZO_CONSOLE_TOKEN"}
+    data_dir = tmp_path / "never-created"
+    args = [sys.executable, "-m", "backend.cli", "serve", "--host", "0.0.0.0", "--port", "0"]
+    proc = subprocess.Popen(
+        [*args, "--data-dir", str(data_dir)],
+        cwd=REPO,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        stdout, stderr = proc.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        pytest.fail("serve --host 0.0.0.0 without a token did not exit: it is serving")
+    assert proc.returncode == 2
+    assert stdout == ""  # never printed a listening address
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and "token" in lines[0] and "0.0.0.0" in lines[0], stderr
+    assert not data_dir.exists()  # nothing written
