@@ -115,6 +115,19 @@ def _bench_server(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_console(args: argparse.Namespace) -> int:
+    from backend.benchmarks.console import format_table, run_bench
+
+    if not 5 <= args.seconds <= 3600:
+        raise _UsageError(f"--seconds must be 5..3600, got {args.seconds:g}")
+    try:
+        result = run_bench(args.seconds, scene=not args.no_scene)
+    except RuntimeError as exc:
+        raise _UsageError(str(exc)) from None
+    _print_json_or_table(result, args.json, format_table(result))
+    return 0
+
+
 def _scenario(args: argparse.Namespace) -> int:
     from backend.scenario import command
 
@@ -272,6 +285,12 @@ def build_parser() -> argparse.ArgumentParser:
     b_srv.add_argument("--clients", type=int, default=20, help="WebSocket clients (default 20)")
     b_srv.add_argument("--seconds", type=float, default=60.0, help="run length (default 60)")
     b_srv.set_defaults(run=_bench_server)
+
+    b_con = bench_sub.add_parser("console", help="the browser console's plot rate and memory")
+    b_con.add_argument("--json", action="store_true", help="print one JSON object")
+    b_con.add_argument("--seconds", type=float, default=30.0, help="run length (default 30)")
+    b_con.add_argument("--no-scene", action="store_true", help="serve without the 3D scene")
+    b_con.set_defaults(run=_bench_console)
 
     ident = sub.add_parser("identify", help="identify the VCM parameters (paper Sec. VI.A)")
     ident.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")

@@ -124,9 +124,16 @@ class SwitchingController:
         self.mode = ROUGH
 
     def stop_point(self, max_decel_m_s2: float = 0.5) -> float:
-        """Where the table can come to rest from its present velocity."""
+        """Where the table can come to rest from its present velocity at max_decel_m_s2 (the
+        default is a cautious figure, for predicting whether a jog stays inside the limits)."""
         v = self._observer.velocity
         return self._observer.position + v * abs(v) / (2.0 * max_decel_m_s2)
+
+    def halt_point(self) -> float:
+        """Where the table comes to rest if it is braked by dry friction alone (Coulomb force
+        over the moving mass): the nearest point a stop can hold at, and the one it holds at."""
+        m = self._model
+        return self.stop_point(m.coulomb_friction_n / m.total_mass_kg)
 
     def set_target(self, target_m: float, position_m: float, current_a: float) -> None:
         """A new target: rough if far or moving, else straight to precision."""

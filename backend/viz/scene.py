@@ -2,12 +2,14 @@
 the target marker, moving live with the stage and coloured by mode.
 
 The table's displacement is magnified (shown in the scene's label) so that micrometres are
-visible on a part 130 mm long. viser listens on loopback only; the scene is updated at 30 Hz from
-the control loop's latest snapshot by a thread of its own, in one atomic batch per frame.
+visible on a part 130 mm long. viser listens on loopback only; the scene is updated at up to
+30 Hz, and only when what it shows changes, from the control loop's latest snapshot by a thread of
+its own, in one atomic batch per frame.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 
 import viser
@@ -16,6 +18,7 @@ from backend.runtime.loop import ControlLoop
 
 MAGNIFICATION = 100.0  # scene mm per stage mm
 FRAME_S = 1.0 / 30.0
+STEP_UM = 0.5  # 0.05 mm in the scene: well under a pixel
 MODE_COLOURS = {
     "idle": (150, 150, 150),
     "rough": (70, 130, 220),
@@ -37,10 +40,15 @@ class StageScene:
         )
         scene = self.server.scene
         camera = self.server.initial_camera
-        camera.position = (0.10, -0.32, 0.20)
-        camera.look_at = (0.05, 0.0, 0.0)
+        camera.position = (0.04, -0.19, 0.11)
+        camera.look_at = (0.03, 0.0, 0.01)
         camera.up = (0.0, 0.0, 1.0)
-        self.server.gui.configure_theme(control_layout="collapsible", show_logo=False)
+        # The scene displays; it commands nothing. Its (empty) control panel starts minimised so
+        # the stage fills the console's frame.
+        self.server.gui.configure_theme(show_logo=False, show_share_button=False)
+        panel = self.server.gui.main_panel
+        panel.dock_right()
+        panel.minimize()
         scene.add_box(
             "/base",
             color=(90, 90, 100),
@@ -109,21 +117,29 @@ class StageScene:
         self.server.stop()
 
     def _run(self) -> None:
-        last_mode = ""
+        # The browser renders on demand: every update costs a frame. Send one only when what is
+        # shown changes by more than a fraction of a pixel (STEP_UM of stage travel) or the mode
+        # changes, so a stage at rest costs the browser nothing.
+        last_mode, last_x_um, last_target_um = "", math.inf, math.inf
         while not self._stop.wait(FRAME_S):
             s = self.loop.snapshot
-            x = (s.position_um if s.position_um == s.position_um else 0.0) * 1e-6 * MAGNIFICATION
+            x_um = 0.0 if math.isnan(s.position_um) else s.position_um
+            target_um = s.target_um
+            moved = abs(x_um - last_x_um) >= STEP_UM
+            retargeted = not math.isnan(target_um) and abs(target_um - last_target_um) >= STEP_UM
+            if not (moved or retargeted or s.mode != last_mode):
+                continue
             with self.server.atomic():
-                self.table.position = (80 * M + x, 0.0, 12.5 * M)
-                self.pzt.position = (5 * M + x, 0.0, 20 * M)
-                self.shaft.position = (-25 * M + x, 0.0, 20 * M)
-                if s.target_um == s.target_um:
+                if moved:
+                    x = x_um * 1e-6 * MAGNIFICATION
+                    self.table.position = (80 * M + x, 0.0, 12.5 * M)
+                    self.pzt.position = (5 * M + x, 0.0, 20 * M)
+                    self.shaft.position = (-25 * M + x, 0.0, 20 * M)
+                    last_x_um = x_um
+                if retargeted:
                     self.target.visible = True
-                    self.target.position = (
-                        145 * M + s.target_um * 1e-6 * MAGNIFICATION,
-                        0.0,
-                        26 * M,
-                    )
+                    self.target.position = (145 * M + target_um * 1e-6 * MAGNIFICATION, 0.0, 26 * M)
+                    last_target_um = target_um
                 if s.mode != last_mode:
                     self.table.color = MODE_COLOURS.get(s.mode, (150, 150, 150))
                     self.label.text = f"{s.mode} - displacement x{MAGNIFICATION:g}"

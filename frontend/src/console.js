@@ -10,6 +10,7 @@ const STALE_MS = 1000;        // no telemetry this long: the readouts are stale
 const WINDOW_S = 10;          // plot history
 const DECIMATE = 10;          // 1 kHz samples -> 100 Hz plot points
 const POINTS = WINDOW_S * 1000 / DECIMATE;
+const FRAME_MS = 40;          // plot redraw period: 25 frames a second
 
 const $ = (id) => document.getElementById(id);
 const clientId = localStorage.getItem("piezo-client-id") ||
@@ -244,16 +245,22 @@ function ordered(a) {
   for (let k = 0; k < n; k++) out[k] = a[(start + k) % POINTS];
   return out;
 }
+// Redraws per second and the time they take, for `piezo-console bench console`.
+const frameStats = { frames: 0, drawMs: 0 };
+window.consoleStats = frameStats;
 setInterval(() => {
   render();
   if (!hist.n) return;
+  const t0 = performance.now();
   zoomed = latest && (latest.mode === "precision" || latest.mode === "holding");
   const t = ordered(hist.t);
   plots.position.setData([t, ordered(hist.pos), ordered(hist.tgt)]);
   plots.error.setData([t, ordered(hist.err)]);
   plots.drives.setData([t, ordered(hist.vcm), ordered(hist.pzt)]);
   plots.ivsc.setData([t, ordered(hist.ueq), ordered(hist.du)]);
-}, 50);
+  frameStats.frames += 1;
+  frameStats.drawMs += performance.now() - t0;
+}, FRAME_MS);
 // The 3D scene, through this server's own port (/viser/), when the server runs one.
 api("GET", "/scene").then((s) => {
   if (s.viser_port) { $("scene").src = "/viser/"; $("scene-panel").hidden = false; }

@@ -48,13 +48,13 @@ PAGE_TIMEOUT_MS = 15_000
 class Server:
     """One `piezo-console serve` process on 127.0.0.1 and what it printed."""
 
-    def __init__(self, data_dir: Path, port: int = 0) -> None:
+    def __init__(self, data_dir: Path, port: int = 0, viser: bool = False) -> None:
         self.data_dir = data_dir
         data_dir.mkdir(parents=True, exist_ok=True)
         env = {k: v for k, v in os.environ.items() if k != "PIEZO_CONSOLE_TOKEN"}
         env["PYTHONUNBUFFERED"] = "1"
         args = [sys.executable, "-m", "backend.cli", "serve", "--port", str(port)]
-        args += ["--no-viser", "--data-dir", str(data_dir)]
+        args += ["--data-dir", str(data_dir)] + ([] if viser else ["--no-viser"])
         self.proc = subprocess.Popen(
             args,
             cwd=REPO,
@@ -148,8 +148,8 @@ def start_server(tmp_path: Path) -> Iterator[Callable[..., Server]]:
     """Start servers (fresh data dirs under tmp_path); every one is SIGTERMed at teardown."""
     started: list[Server] = []
 
-    def start(port: int = 0) -> Server:
-        server = Server(tmp_path / f"data-{len(started)}", port)
+    def start(port: int = 0, viser: bool = False) -> Server:
+        server = Server(tmp_path / f"data-{len(started)}", port, viser)
         started.append(server)
         return server
 
@@ -310,11 +310,6 @@ def console(
     live. At teardown: no uncaught script error in the page, and everything closed."""
     context = browser.new_context(viewport={"width": 1400, "height": 1000})
     context.set_default_timeout(PAGE_TIMEOUT_MS)
-    # The server runs with --no-viser, but `serve` ignores that flag (cli.py never passes it to
-    # Settings), so /api/v1/scene names a viser port and the page embeds the WebGL scene, which
-    # under SwiftShader makes the page take ~10 s per action. Answer /scene as a --no-viser
-    # server would; test_no_viser_means_no_scene shows the flag's bug on its own.
-    context.route("**/api/v1/scene", lambda route: route.fulfill(json={"viser_port": None}))
     try:
         page = context.new_page()
         name = re.sub(r"[^a-zA-Z0-9]+", "-", request.node.name.removeprefix("test_")).strip("-")

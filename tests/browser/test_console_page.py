@@ -8,10 +8,13 @@ from __future__ import annotations
 import io
 import time
 from collections.abc import Callable
+from pathlib import Path
 
+import numpy as np
 import pytest
+from numpy.typing import NDArray
 from PIL import Image
-from playwright.sync_api import Browser, expect
+from playwright.sync_api import Browser, Page, expect
 
 from tests.browser.conftest import Console, Server, ServerExitedError
 
@@ -234,7 +237,7 @@ def test_escape_stops_a_keyboard_jog(console: Console) -> None:
     modes = [s["mode-readout"] for s in after]
     assert "jogging" not in modes, f"jogging again after Escape: {modes}"
     last = float(after[-1]["position-readout"])
-    assert abs(last - first) <= 1.0, f"moved on after Escape: {first} -> {last}"
+    assert abs(last - first) <= 1.0, f"moved on after Escape: {first} -> {last}: {after}"
 
 
 # --- 8 -------------------------------------------------------------------------------------------
@@ -343,5 +346,61 @@ def test_no_viser_server_shows_no_scene(browser: Browser, server: Server) -> Non
             page.goto(server.url)
         assert scene.value.json() == {"viser_port": None}
         expect(page.get_by_test_id("scene")).to_be_hidden()
+    finally:
+        context.close()
+
+
+# --- the viser scene -----------------------------------------------------------------------------
+def scene_picture(page: Page) -> NDArray[np.int16]:
+    """The 3D scene's frame as the operator sees it, as RGB pixels."""
+    png = page.get_by_test_id("scene").screenshot()
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
+
+
+def pzt_block_x(picture: NDArray[np.int16]) -> float:
+    """The mean column of the PZT block's orange pixels (the left edge, where viser's orange
+    software-rendering notice bar sits, excluded)."""
+    r, g, b = picture[..., 0], picture[..., 1], picture[..., 2]
+    orange = (r > 140) & (g > 60) & (g < 150) & (b < 100) & (r - b > 90)
+    orange[:, :40] = False
+    columns = np.nonzero(orange)[1]
+    assert columns.size > 20, f"the PZT block is not in the scene ({columns.size} orange pixels)"
+    return float(columns.mean())
+
+
+def test_the_3d_scene_renders_and_the_table_moves_with_the_stage(
+    browser: Browser, start_server: Callable[..., Server], screenshots: Path
+) -> None:
+    """With viser on (through the API's own port), the scene shows the stage (not a blank canvas)
+    and a move of 300 um visibly moves the table between two screenshots."""
+    server = start_server(viser=True)
+    context = browser.new_context(viewport={"width": 1400, "height": 1000})
+    context.set_default_timeout(60_000)  # WebGL through SwiftShader is slow
+    try:
+        page = context.new_page()
+        console = Console(page, server, screenshots, "3d-scene")
+        page.goto(server.url)
+        console.wait_live()
+        page.frame_locator('[data-testid="scene"]').locator("canvas").first.wait_for()
+        # Wait for the stage's parts to be drawn: many distinct colours, not a blank canvas.
+        deadline = time.monotonic() + 60.0
+        before = scene_picture(page)
+        while len(np.unique(before.reshape(-1, 3), axis=0)) < 200:
+            assert time.monotonic() < deadline, "the 3D canvas stayed blank for 60 s"
+            time.sleep(0.5)
+            before = scene_picture(page)
+        drawn = np.any(np.abs(before - 255) > 40, axis=2).mean()
+        assert drawn > 0.03, f"only {drawn:.1%} of the scene is drawn"
+        Image.fromarray(before.astype(np.uint8)).save(screenshots / "browser-3d-scene-0um.png")
+
+        move_and_hold(console, 300.0)
+        time.sleep(0.5)  # the scene refreshes at 30 Hz; let its last frames arrive
+        after = scene_picture(page)
+        Image.fromarray(after.astype(np.uint8)).save(screenshots / "browser-3d-scene-300um.png")
+        # The PZT block (orange, whatever the mode) rides with the table: 300 um magnified x100
+        # is 30 mm in the scene, a few tens of pixels to the right.
+        shift = pzt_block_x(after) - pzt_block_x(before)
+        assert shift > 10.0, f"the table did not visibly move: the PZT block moved {shift:.1f} px"
+        assert not console.page_errors, f"uncaught script errors: {console.page_errors}"
     finally:
         context.close()
