@@ -19,8 +19,6 @@ from backend.control.model import NominalModel
 from backend.control.profile import Profile, QuinticProfile, RampProfile, TriplePoleProfile
 
 BREAKAWAY, TRACKING = 0, 1
-END_GUARD_M = 20e-6  # near a sensor end, approach through a waypoint this far inside
-FINAL_SPEED_M_S = 1e-3  # ... and cover the last stretch this slowly
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,7 +41,6 @@ class RoughMove:
     __slots__ = (
         "_dir",
         "_dt",
-        "_final_m",
         "_force_n",
         "_forcing",
         "_ivsc",
@@ -85,7 +82,6 @@ class RoughMove:
         self._force_n = 0.0
         self._start_m = 0.0
         self._target_m = 0.0
-        self._final_m: float | None = None
         self._t = 0.0
 
     @property
@@ -102,7 +98,6 @@ class RoughMove:
         return (
             self._phase == TRACKING
             and self._profile is self._quintic
-            and self._final_m is None
             and self._t >= self._quintic.duration_s
         )
 
@@ -121,21 +116,8 @@ class RoughMove:
     ) -> None:
         """A move to target_m, or with jog_velocity_m_s != 0 a jog at that velocity."""
         self._jog_v = jog_velocity_m_s
-        self._final_m = None
         if jog_velocity_m_s != 0.0:
             target_m = position_m + (1.0 if jog_velocity_m_s > 0.0 else -1.0)
-        elif self._tune.profile == "quintic":
-            # A rough move overshoots by micrometres: near a sensor end, where an overshoot
-            # would blind the controller, stop short at a waypoint and creep the rest.
-            m = self._model
-            inward = 0.0
-            if target_m > m.sensor_max_m - END_GUARD_M and target_m > position_m:
-                inward = -1.0
-            elif target_m < m.sensor_min_m + END_GUARD_M and target_m < position_m:
-                inward = 1.0
-            if inward and abs(target_m - position_m) > 2.0 * END_GUARD_M:
-                self._final_m = target_m
-                target_m += inward * END_GUARD_M
         self._target_m = target_m
         self._start_m = position_m
         self._dir = 1.0 if target_m >= position_m else -1.0
@@ -185,19 +167,6 @@ class RoughMove:
                 limit = self._model.vcm_voltage_limit_v
                 return min(max(v, -limit), limit)
         prof = self._profile
-        if (
-            self._final_m is not None
-            and self._t >= self._quintic.duration_s
-            and abs(velocity_m_s) < FINAL_SPEED_M_S
-        ):
-            final, self._final_m = self._final_m, None
-            self._target_m = final
-            duration = QuinticProfile.duration(
-                final - position_m, FINAL_SPEED_M_S, tune.max_accel_m_s2, 0.02
-            )
-            self._quintic.plan(position_m, 0.0, final, duration)
-            self._t = 0.0
-            self._ivsc.start(0.0, 0.0, 0.0, self._dir, current_a)
         prof.sample(self._t)
         self._t += self._dt
         return self._ivsc.update(

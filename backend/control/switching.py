@@ -10,6 +10,7 @@ commands come back as attributes (no allocation per tick). Modes:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from backend.control.estimator import RigidObserver
@@ -20,6 +21,13 @@ from backend.control.rough import RoughMove, RoughTuning
 IDLE, ROUGH, PRECISION, HOLDING = "idle", "rough", "precision", "holding"
 DT_S = 1e-3
 HOLD_TOLERANCE_M = 10e-9 * (1 + 1e-6)
+# A rough move can overshoot by tens of micrometres, and past a sensor end the controller is
+# blind. A target this close to an end, approached from inside, is reached in two parts: a rough
+# move to a waypoint END_GUARD_M inside it, then precision steps of at most STAGE_FRACTION * eps,
+# each started from standstill (where the IFC overshoots by about a micrometre, not tens).
+END_GUARD_M = 25e-6
+STAGE_FRACTION = 0.875
+STAGE_REACHED_M = 0.5e-6  # an intermediate step counts as reached this close, at standstill
 
 
 @dataclass(frozen=True, slots=True)
@@ -35,6 +43,7 @@ class SwitchingTuning:
 
 class SwitchingController:
     __slots__ = (
+        "_final_m",
         "_friction_n",
         "_friction_w",
         "_ifc",
@@ -62,6 +71,7 @@ class SwitchingController:
         self._friction_w = 0.0
         self._still = 0
         self._jogging = False
+        self._final_m = math.nan  # the operator's target while stepping toward it near an end
         self.mode = IDLE
         self.target_m = 0.0
         self.vcm_voltage_v = 0.0
@@ -121,6 +131,7 @@ class SwitchingController:
             jog_velocity_m_s=velocity_m_s,
         )
         self._jogging = True
+        self._final_m = math.nan
         self.mode = ROUGH
 
     def stop_point(self, max_decel_m_s2: float = 0.5) -> float:
@@ -135,9 +146,30 @@ class SwitchingController:
         m = self._model
         return self.stop_point(m.coulomb_friction_n / m.total_mass_kg)
 
+    @property
+    def final_target_m(self) -> float:
+        """The operator's target (target_m is an intermediate step while approaching a sensor
+        end)."""
+        return self.target_m if math.isnan(self._final_m) else self._final_m
+
     def set_target(self, target_m: float, position_m: float, current_a: float) -> None:
-        """A new target: rough if far or moving, else straight to precision."""
+        """A new target: rough if far or moving, else straight to precision. Near a sensor end,
+        approached from inside, through a waypoint and precision steps (see END_GUARD_M)."""
         self._jogging = False
+        self._final_m = math.nan
+        m = self._model
+        inward = 0.0
+        if target_m > m.sensor_max_m - END_GUARD_M and target_m > position_m:
+            inward = -1.0
+        elif target_m < m.sensor_min_m + END_GUARD_M and target_m < position_m:
+            inward = 1.0
+        if inward != 0.0 and abs(target_m - position_m) > self._stage_step_m():
+            self._final_m = target_m
+            waypoint = target_m + inward * END_GUARD_M
+            if (waypoint - position_m) * (target_m - position_m) > 0.0:
+                target_m = waypoint  # still far: a rough move to the waypoint first
+            else:
+                target_m = self._next_stage(position_m)
         self.target_m = target_m
         if (
             abs(target_m - position_m) < self._tune.switch_error_m
@@ -146,6 +178,18 @@ class SwitchingController:
             self._enter_precision(position_m, current_a)
         else:
             self._enter_rough(position_m, current_a)
+
+    def _stage_step_m(self) -> float:
+        return STAGE_FRACTION * self._tune.switch_error_m
+
+    def _next_stage(self, from_m: float) -> float:
+        """The next intermediate target toward the final one, at most one stage step on."""
+        final = self._final_m
+        step = self._stage_step_m()
+        if abs(final - from_m) <= step:
+            self._final_m = math.nan
+            return final
+        return from_m + (step if final > from_m else -step)
 
     def _enter_rough(self, position_m: float, current_a: float) -> None:
         m = self._model
@@ -202,6 +246,14 @@ class SwitchingController:
             # re-entered only when the table is disturbed beyond it.
             within = abs(self.target_m - position_m) <= HOLD_TOLERANCE_M
             self.mode = HOLDING if ifc.locked or (self.mode == HOLDING and within) else PRECISION
+            if not math.isnan(self._final_m):
+                self.mode = PRECISION  # an intermediate step: not in position yet
+                if (
+                    abs(self.target_m - position_m) < STAGE_REACHED_M
+                    and self._still >= tune.standstill_ticks
+                ):
+                    self.target_m = self._next_stage(self.target_m)
+                    self._enter_precision(position_m, current_a)
             if abs(self.target_m - position_m) >= 2.0 * tune.switch_error_m:
                 self._enter_rough(position_m, current_a)  # disturbed far away: start over
 

@@ -111,13 +111,6 @@ def test_a_relative_move_beyond_the_soft_limits_is_422_naming_by_um(api: httpx.C
     assert "by_um" in response.text and "485" in response.text
 
 
-@pytest.mark.xfail(
-    # How far a move overshoots varies from run to run: make this a plain test once fixed.
-    strict=False,
-    reason="bug: long moves inside the soft limits overshoot by up to ~20 um, past the sensor "
-    "range (-10..490 um); the stage faults (sensor out of range) and, resting out of range with "
-    "the VCM off, cannot be reset",
-)
 def test_long_moves_to_the_ends_of_the_soft_range_settle_without_a_fault(server: Server) -> None:
     with server.client() as client:
         for target_um in (40.0, 470.0, 40.0, 485.0, 300.0, -5.0, 480.0, -5.0):

@@ -151,14 +151,12 @@ def test_holding_keeps_the_reading_within_10_nm_for_2_s() -> None:
         assert c["pzt_voltage_v"][held].max() == 0.0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known defect: near the lower sensor end the hybrid move still hands over to "
-    "precision while the table creeps, and it slides to -10.8 um true (0.8 um beyond the "
-    "sensor range) before the hold thrust stops it; the upper end stays within range",
-)
 def test_moves_to_the_soft_limits_stay_within_the_sensor_range() -> None:
+    """Long moves to both soft limits (5 um inside the sensor ends) never leave the sensor's
+    range, and settle within 10 nm."""
     result = run_moves("hybrid", [485e-6, -5e-6], 1.5, seed=0)
+    for m in result.moves:
+        assert_settled_within_10_nm(m)
     true_um = result.telemetry.columns["true_position_um"]
     assert true_um.max() <= 490.0
     assert true_um.min() >= -10.0
