@@ -30,6 +30,11 @@ JOG_DEADMAN_S = 0.5
 LAG_HISTORY = 1 << 16
 
 
+def _um(metres: float) -> float:
+    """Metres as micrometres to the picometre: 100e-6 m reads 100.0 um, not 99.99999999999999."""
+    return round(metres * 1e6, 6)
+
+
 @dataclass(slots=True)
 class LoopConfig:
     soft_min_m: float
@@ -78,8 +83,8 @@ class MoveRecord:
         return {
             "move_id": self.move_id,
             "status": self.status,
-            "target_um": self.target_m * 1e6,
-            "start_um": None if math.isnan(self.start_m) else self.start_m * 1e6,
+            "target_um": _um(self.target_m),
+            "start_um": None if math.isnan(self.start_m) else _um(self.start_m),
             "client": self.client,
             "reason": self.reason,
             "command_latency_ms": None if math.isnan(latency) else latency * 1e3,
@@ -380,13 +385,13 @@ class ControlLoop:
         r = self._last_reading
         target = self._target_m
         error = (target - r.position_m) if not math.isnan(target) else 0.0
-        position_um = r.position_m * 1e6
+        position_um = _um(r.position_m)
         ok = not math.isnan(target) and abs(error) <= self.config.tolerance_m * (1 + 1e-6)
         return StateSnapshot(
             mode=self._mode,
             position_um=position_um if math.isfinite(position_um) else math.nan,
-            target_um=target * 1e6 if not math.isnan(target) else math.nan,
-            error_nm=error * 1e9,
+            target_um=_um(target),
+            error_nm=round(error * 1e9, 3),
             in_position=ok and self._mode == "holding",
             vcm_voltage_v=self.stage.vcm_voltage_v,
             pzt_voltage_v=self.stage.pzt_voltage_v,
