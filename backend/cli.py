@@ -168,12 +168,8 @@ def _serve(args: argparse.Namespace) -> int:
         )
     if not 0 <= args.port <= 65535:
         raise _UsageError(f"--port must be 0..65535, got {args.port}")
-    if args.stage != "sim":
-        raise _UsageError(
-            f"--stage {args.stage}: only the built-in simulator ('sim') is "
-            "available; the device driver for tcp:// stages is not built yet"
-        )
     params = _load_plant(args.plant)
+    device = _open_device(args.stage) if args.stage != "sim" else None
     data_dir = Path(args.data_dir)
     try:
         data_dir.mkdir(parents=True, exist_ok=True)
@@ -194,11 +190,14 @@ def _serve(args: argparse.Namespace) -> int:
         sensor_range_m=(params.sensor_min_m, params.sensor_max_m),
         viser=not args.no_viser,
     )
-    app = create_app(settings, lambda: SimulatedStage(params, seed=args.seed))
+    if device is not None:
+        app = create_app(settings, lambda: device)
+    else:
+        app = create_app(settings, lambda: SimulatedStage(params, seed=args.seed))
     host = f"[{args.host}]" if family == socket.AF_INET6 else args.host
     print(
         f"piezo-console: console at http://{host}:{port}/  (API /api/v1, docs /docs; "
-        f"stage: simulator; data: {data_dir})",
+        f"stage: {device.url if device is not None else 'simulator'}; data: {data_dir})",
         flush=True,
     )
     config = uvicorn.Config(app, log_level="warning", lifespan="on", ws_ping_interval=20)
@@ -208,6 +207,55 @@ def _serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, lambda *_: None)
     uvicorn.Server(config).run(sockets=[sock])
     print("piezo-console: stopped, drives at zero", flush=True)
+    return 0
+
+
+def _open_device(url: str) -> Any:
+    """The device driver on --stage tcp://HOST:PORT or serial:///dev/X, connected."""
+    from backend.hardware.device import DeviceError, DeviceStage, transport_for
+
+    try:
+        return DeviceStage(transport_for(url))
+    except ValueError as exc:
+        raise _UsageError(f"--stage {exc}") from None
+    except DeviceError as exc:
+        raise _UsageError(f"--stage {url}: {exc}") from None
+
+
+def _emulator(args: argparse.Namespace) -> int:
+    from backend.hardware import emulator
+
+    params = _load_plant(args.plant)
+    if not 0 <= args.port <= 65535:
+        raise _UsageError(f"--port must be 0..65535, got {args.port}")
+    if not 0.01 <= args.watchdog_ms / 1e3 <= 60:
+        raise _UsageError("--watchdog-ms must be 10..60000")
+    try:
+        faults = [emulator.parse_fault(f) for f in args.fault]
+    except ValueError as exc:
+        raise _UsageError(f"--fault {exc}") from None
+    try:
+        return emulator.run(
+            params,
+            args.host,
+            args.port,
+            realtime=args.realtime,
+            serial=args.serial,
+            faults=faults,
+            watchdog_s=args.watchdog_ms / 1e3,
+            seed=args.seed,
+        )
+    except OSError as exc:
+        raise _UsageError(f"cannot listen on {args.host}:{args.port}: {exc.strerror}") from None
+
+
+def _bench_device(args: argparse.Namespace) -> int:
+    from backend.benchmarks.device import format_table, run_bench
+
+    if not 1 <= args.seconds <= 3600:
+        raise _UsageError("--seconds must be 1..3600")
+    result = run_bench(args.seconds, args.latency_seconds)
+    _print_json_or_table(result, args.json, format_table(result))
     return 0
 
 
@@ -233,7 +281,9 @@ def build_parser() -> argparse.ArgumentParser:
     b_sim.set_defaults(run=_bench_sim)
 
     serve = sub.add_parser("serve", help="the console on the simulated stage (default)")
-    serve.add_argument("--stage", default="sim", help="sim (default) or tcp://HOST:PORT")
+    serve.add_argument(
+        "--stage", default="sim", help="sim (default), tcp://HOST:PORT or serial:///dev/X"
+    )
     serve.add_argument("--host", default="127.0.0.1", help="listen address (default loopback)")
     serve.add_argument("--port", type=int, default=8000, help="port (default 8000; 0: any)")
     serve.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")
@@ -272,6 +322,37 @@ def build_parser() -> argparse.ArgumentParser:
     b_srv.add_argument("--clients", type=int, default=20, help="WebSocket clients (default 20)")
     b_srv.add_argument("--seconds", type=float, default=60.0, help="run length (default 60)")
     b_srv.set_defaults(run=_bench_server)
+
+    b_dev = bench_sub.add_parser("device", help="the device link: round trips, 1 kHz lockstep")
+    b_dev.add_argument("--json", action="store_true", help="print one JSON object")
+    b_dev.add_argument("--seconds", type=float, default=60.0, help="lockstep run (default 60)")
+    b_dev.add_argument(
+        "--latency-seconds", type=float, default=5.0, help="per round-trip run (default 5)"
+    )
+    b_dev.set_defaults(run=_bench_device)
+
+    emu = sub.add_parser("emulator", help="serve the simulator as a controller board (TCP/pty)")
+    emu.add_argument("--port", type=int, default=7700, help="TCP port (default 7700; 0: any)")
+    emu.add_argument("--host", default="127.0.0.1", help="listen address (default loopback)")
+    emu.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")
+    timing = emu.add_mutually_exclusive_group()
+    timing.add_argument(
+        "--lockstep", action="store_true", help="advance by each exchange's dt (default)"
+    )
+    timing.add_argument("--realtime", action="store_true", help="run on the wall clock")
+    emu.add_argument("--serial", action="store_true", help="also serve a pty pair (serial line)")
+    emu.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="NAME[=VALUE]",
+        help="inject at start (repeatable): sensor_dropout, noise_burst, friction_x3, "
+        "pzt_open_circuit, amplifier_overload, delay_frames=MS, drop_frames=P|N, "
+        "corrupt_frames=P|N, ...",
+    )
+    emu.add_argument("--watchdog-ms", type=float, default=250.0, help="heartbeat timeout")
+    emu.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    emu.set_defaults(run=_emulator)
 
     ident = sub.add_parser("identify", help="identify the VCM parameters (paper Sec. VI.A)")
     ident.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")

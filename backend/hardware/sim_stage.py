@@ -79,3 +79,14 @@ class SimulatedStage(Stage):
 
     def clear_faults(self) -> None:
         self._injected = StageFault.NONE
+
+    def scale_friction(self, factor: float) -> None:
+        """Scale the table's dry friction (Coulomb and static) in the running simulation: a
+        stuck or contaminated guide, for the device emulator's fault injection."""
+        from sim.params import P_FC, P_FS
+
+        vector = self.params.vector.copy()
+        vector[P_FC] *= factor
+        vector[P_FS] *= factor
+        vector.flags.writeable = False
+        self._sim._p = vector

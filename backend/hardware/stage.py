@@ -79,6 +79,13 @@ class Stage(ABC):
         """The true table position where it is known (a simulation); None on a real device."""
         return None
 
+    def fault_detail(self) -> str | None:
+        """More about the faults read() reports, where the stage knows (a lost link's cause)."""
+        return None
+
+    def reset_faults(self) -> None:  # noqa: B027 - optional hook
+        """The operator's reset: acknowledge latched faults (a device's lost link)."""
+
     def zero_drives(self) -> None:
         """Both drives to zero: the safe state."""
         self.set_vcm_voltage(0.0)

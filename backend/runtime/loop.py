@@ -38,6 +38,9 @@ class LoopConfig:
     move_timeout_s: float = 5.0
     following_error_m: float = 200e-6
     controller: str = "hybrid"
+    # The largest change of the sensor's 1 ms slope the table can make: full VCM force and a
+    # 150 V PZT impact stay well below it; a noisy or spiking sensor goes above.
+    sensor_jump_m: float = 20e-6
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,6 +133,7 @@ class ControlLoop:
         self._jog: _Jog | None = None
         self._in_position_ticks = 0
         self._target_m = math.nan
+        self._x1 = self._x2 = math.nan  # the two previous position readings
         self._on_move_finished = on_move_finished
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
@@ -211,7 +215,18 @@ class ControlLoop:
         ctrl = self._controller
         mode = self._mode
         if reading.faults and mode not in ("fault", "estop"):
-            self._enter_fault(f"stage fault: {reading.faults.describe()}")
+            detail = stage.fault_detail()
+            reason = f"stage fault: {reading.faults.describe()}"
+            self._enter_fault(f"{reason} ({detail})" if detail else reason)
+            mode = self._mode
+        x0, x1, x2 = reading.position_m, self._x1, self._x2
+        self._x1, self._x2 = x0, x1
+        jump = abs(x0 - 2.0 * x1 + x2)  # NaN, so no alarm, until three readings are in
+        if jump > self.config.sensor_jump_m and mode not in ("fault", "estop"):
+            self._enter_fault(
+                f"sensor implausible: its reading jumped {jump * 1e6:.1f} um in 1 ms "
+                f"(limit {self.config.sensor_jump_m * 1e6:g} um)"
+            )
             mode = self._mode
         if mode in ("fault", "estop", "idle"):
             stage.zero_drives()
@@ -284,6 +299,8 @@ class ControlLoop:
             self.stage.zero_drives()
         elif isinstance(c, cmd.Reset):
             if self._mode in ("fault", "estop"):
+                self.stage.reset_faults()
+                self._x1 = self._x2 = math.nan
                 self._fault = None
                 self._mode = "idle"
                 self._target_m = math.nan
