@@ -95,6 +95,7 @@ class Board:
         self._rng = np.random.default_rng(self.seed + 1)
         self._heard_wall: float | None = None  # the watchdog is armed by the first heartbeat
         self._frame_count = 0
+        self._link_counts: dict[Fault, int] = {}
         self._next_tick: float | None = None
 
     # --- faults ------------------------------------------------------------------------------
@@ -125,7 +126,8 @@ class Board:
             return False
         value = self.injected[fault]
         if value >= 1.0:
-            return self._frame_count % round(value) == 0
+            self._link_counts[fault] = count = self._link_counts.get(fault, 0) + 1
+            return count % round(value) == 0
         return value == 0.0 or bool(self._rng.random() < value)
 
     def reply_delay_s(self) -> float:

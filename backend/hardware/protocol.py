@@ -163,7 +163,7 @@ class StreamDecoder:
             if len(buf) < total:
                 return None
             try:
-                frame = decode(memoryview(buf)[:total])
+                frame = decode(bytes(buf[:total]))
             except ProtocolError:
                 self._skip()
                 raise
