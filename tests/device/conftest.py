@@ -16,6 +16,7 @@ import pytest
 from backend.hardware.device import DeviceStage, transport_for
 from backend.runtime.loop import ControlLoop, LoopConfig
 from backend.runtime.telemetry import MODE_INDEX
+from tests.api.conftest import start_server  # noqa: F401 - the console server fixture
 
 REPO = Path(__file__).resolve().parents[2]
 READY = re.compile(r"ready on tcp://127\.0\.0\.1:(\d+)(?: serial://(\S+))? \((\w+)\)")
@@ -101,7 +102,7 @@ class Console:
 
     def first_fault_tick(self, since_seq: int) -> tuple[int, dict[str, float]]:
         """(index, the next sample) of the first fault sample after since_seq."""
-        first, cols = self.loop.ring.read(since_seq)
+        _, cols = self.loop.ring.read(since_seq)
         faulted = (cols["mode"] == MODE_INDEX["fault"]).nonzero()[0]
         assert faulted.size, "no fault sample"
         i = int(faulted[0])

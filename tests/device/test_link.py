@@ -81,7 +81,7 @@ def test_a_silent_board_is_a_communication_fault_with_its_reason(
     try:
         stage.advance(1e-3)
         assert stage.read().faults == StageFault.NONE
-        stage.inject(fault.split("=")[0], float(fault.partition("=")[2] or 0))
+        stage.inject(fault.split("=", maxsplit=1)[0], float(fault.partition("=")[2] or 0))
         stage.set_vcm_voltage(1.0)
         stage.advance(1e-3)
         reading = stage.read()
@@ -98,9 +98,9 @@ def _raw(port: int) -> tuple[socket.socket, pr.StreamDecoder]:
     return sock, pr.StreamDecoder()
 
 
-def _ask(sock: socket.socket, dec: pr.StreamDecoder, kind: int, seq: int, body: bytes = b"") -> (
-    pr.BoardState
-):
+def _ask(
+    sock: socket.socket, dec: pr.StreamDecoder, kind: int, seq: int, body: bytes = b""
+) -> pr.BoardState:
     sock.sendall(pr.encode(kind, seq, body))
     while True:
         frame = dec.next()
