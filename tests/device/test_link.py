@@ -136,3 +136,22 @@ def test_the_board_zeroes_its_drives_when_heartbeats_stop(
         assert _ask(sock, dec, pr.MsgType.CONTROL, seq + 1, clear).status == 0
         state = _ask(sock, dec, pr.MsgType.SET_VCM, seq + 2, pr.SET_VCM_REQ.pack(3.0))
         assert state.vcm_voltage_v == pytest.approx(3.0, abs=1e-3)
+
+
+def test_a_realtime_board_keeps_its_own_clock_and_the_driver_waits_for_each_tick(
+    start_emulator: Callable[..., Emulator],
+) -> None:
+    emulator = start_emulator("--realtime")
+    stage = DeviceStage(transport_for(emulator.tcp_url))
+    try:
+        assert stage.realtime
+        start_board, start_wall = stage.time_s, time.monotonic()
+        for _ in range(300):
+            stage.advance(1e-3)
+        wall = time.monotonic() - start_wall
+        assert wall >= 0.29  # advance() blocked for the ticks
+        board = stage.read().time_s - start_board
+        assert 0.5 * wall <= board <= wall + 0.05  # the board's time followed the wall clock
+        assert stage.read().faults == StageFault.NONE
+    finally:
+        stage.close()
