@@ -191,6 +191,10 @@ def _serve(args: argparse.Namespace) -> int:
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    # Accepted connections inherit this: a fixed 256 KiB send buffer instead of autotuning up to
+    # 4 MiB, so a telemetry client that stops reading holds about a second of stale samples in
+    # the kernel, not twenty, and the hub's bounded queue (oldest dropped) takes over from there.
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 256 * 1024)
     try:
         sock.bind((args.host, args.port))
     except OSError as exc:
