@@ -26,6 +26,7 @@ HOLD_TOLERANCE_M = 10e-9 * (1 + 1e-6)
 # move to a waypoint END_GUARD_M inside it, then precision steps of at most STAGE_FRACTION * eps,
 # each started from standstill (where the IFC overshoots by about a micrometre, not tens).
 END_GUARD_M = 25e-6
+HALT_DECEL_M_S2 = 10.0  # a quick stop; the VCM can brake at ~40 m/s^2 (10 A x 4 N/A on ~1 kg)
 STAGE_FRACTION = 0.875
 STAGE_REACHED_M = 0.5e-6  # an intermediate step counts as reached this close, at standstill
 
@@ -141,10 +142,9 @@ class SwitchingController:
         return self._observer.position + v * abs(v) / (2.0 * max_decel_m_s2)
 
     def halt_point(self) -> float:
-        """Where the table comes to rest if it is braked by dry friction alone (Coulomb force
-        over the moving mass): the nearest point a stop can hold at, and the one it holds at."""
-        m = self._model
-        return self.stop_point(m.coulomb_friction_n / m.total_mass_kg)
+        """Where a quick stop holds: the table braked at HALT_DECEL_M_S2 from its present
+        velocity (the VCM with dry friction can give several times that)."""
+        return self.stop_point(HALT_DECEL_M_S2)
 
     @property
     def final_target_m(self) -> float:

@@ -119,10 +119,10 @@ def test_stop_goes_through_stopping_to_holding_and_the_table_rests(
         while len(rest) < 300:
             rest.extend(json.loads(ws.recv(timeout=2.0))["samples"])
     modes = [s["mode"] for s in samples]
+    modes = modes[modes.index("jogging") :]  # before it: holding at 100 um, with touch-ups
     first_stopping = modes.index("stopping")
-    assert "jogging" in modes[:first_stopping]
     assert "holding" in modes[first_stopping:]
-    assert all(m in ("jogging", "stopping", "holding") for m in modes)
+    assert all(m in ("jogging", "stopping", "holding") for m in modes), sorted(set(modes))
     assert {s["mode"] for s in rest} <= {"holding", "precision"}  # precision: a 1-LSB touch-up
     positions = [s["position_um"] for s in rest[100:]]
     assert max(positions) - min(positions) <= 0.05

@@ -237,7 +237,10 @@ def test_escape_stops_a_keyboard_jog(console: Console) -> None:
     modes = [s["mode-readout"] for s in after]
     assert "jogging" not in modes, f"jogging again after Escape: {modes}"
     last = float(after[-1]["position-readout"])
-    assert abs(last - first) <= 1.0, f"moved on after Escape: {first} -> {last}: {after}"
+    # A jog this slow (10 um/s) stick-slips in slips of a micrometre or two, and a slip under
+    # way when Escape lands ends where it ends (the stop may then bring the table back to where
+    # it could halt). Jogging on would have gone 15 um in these 1.5 s.
+    assert abs(last - first) <= 3.0, f"moved on after Escape: {first} -> {last}: {after}"
 
 
 # --- 8 -------------------------------------------------------------------------------------------
