@@ -19,6 +19,9 @@ from backend.control.model import NominalModel
 from backend.control.profile import Profile, QuinticProfile, RampProfile, TriplePoleProfile
 
 BREAKAWAY, TRACKING = 0, 1
+# A table that has not broken away at this multiple of the static friction it was expected to
+# have is stuck (a jammed guide, a crash into something): the supervisor faults on it.
+STALL_FACTOR = 2.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,6 +54,7 @@ class RoughMove:
         "_quintic",
         "_ramp",
         "_start_m",
+        "_static_n",
         "_t",
         "_target_m",
         "_triple",
@@ -80,6 +84,7 @@ class RoughMove:
         self._phase = BREAKAWAY
         self._dir = 1.0
         self._force_n = 0.0
+        self._static_n = 0.0
         self._start_m = 0.0
         self._target_m = 0.0
         self._t = 0.0
@@ -105,6 +110,16 @@ class RoughMove:
     def reference_m(self) -> float:
         return self._profile.r if self._phase == TRACKING else self._start_m
 
+    @property
+    def breakaway_force_n(self) -> float:
+        """The thrust the breakaway ramp has reached (0 once tracking)."""
+        return self._force_n if self._phase == BREAKAWAY else 0.0
+
+    @property
+    def stalled(self) -> bool:
+        """Still stuck at STALL_FACTOR times the expected static friction."""
+        return self._phase == BREAKAWAY and self._force_n > STALL_FACTOR * self._static_n
+
     def start(
         self,
         target_m: float,
@@ -127,6 +142,7 @@ class RoughMove:
         else:
             self._phase = BREAKAWAY
             self._force_n = self._tune.breakaway_margin * static_friction_n
+            self._static_n = static_friction_n
 
     def _track(self, position_m: float, velocity_m_s: float, current_a: float) -> None:
         tune = self._tune

@@ -116,6 +116,16 @@ class SwitchingController:
         return self._rough.reference_m if self.mode == ROUGH else self.target_m
 
     @property
+    def stalled(self) -> bool:
+        """A rough move's breakaway thrust has reached twice the expected static friction and
+        the table has not moved: it is stuck."""
+        return self.mode == ROUGH and self._rough.stalled
+
+    @property
+    def breakaway_force_n(self) -> float:
+        return self._rough.breakaway_force_n if self.mode == ROUGH else 0.0
+
+    @property
     def standstill(self) -> bool:
         return self._still >= self._tune.standstill_ticks
 

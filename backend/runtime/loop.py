@@ -27,6 +27,7 @@ from backend.runtime.telemetry import MODE_INDEX, TelemetryRing
 DT_S = 1e-3
 SETTLED_HOLD_TICKS = 200  # in position this long (ms) and a move counts as finished
 JOG_DEADMAN_S = 0.5
+STUCK_TRAVEL_M = 5e-6  # a following-error fault after less travel than this: the table is stuck
 LAG_HISTORY = 1 << 16
 
 
@@ -265,6 +266,12 @@ class ControlLoop:
         """Mode, move progress, jog deadman and the safety checks, after the controller's tick."""
         ctrl = self._controller
         cfg = self.config
+        if ctrl.stalled:
+            self._enter_fault(
+                f"table stuck: no motion at {ctrl.breakaway_force_n:.1f} N of thrust, "
+                "twice the static friction expected"
+            )
+            return
         if self._jog is not None:
             self._target_m = ctrl.reference_m
             beyond = ctrl.stop_point()
@@ -279,7 +286,15 @@ class ControlLoop:
         elif ctrl.mode in ("rough", "precision", "holding"):
             self._mode = ctrl.mode
         if ctrl.mode == "rough" and abs(ctrl.reference_m - position_m) > cfg.following_error_m:
-            self._enter_fault(f"following error above {cfg.following_error_m * 1e6:g} um")
+            limit = f"following error above {cfg.following_error_m * 1e6:g} um"
+            move = self._move
+            moved_m = abs(position_m - move.start_m) if move is not None else math.inf
+            if moved_m < STUCK_TRAVEL_M:
+                self._enter_fault(
+                    f"table stuck: no motion ({moved_m * 1e6:.2f} um since the move began), {limit}"
+                )
+            else:
+                self._enter_fault(limit)
             return
         move = self._move
         if move is None:

@@ -91,13 +91,18 @@ def test_a_lost_link_faults_with_its_reason_and_drives_zero_over_serial(
 def test_a_stuck_table_ends_a_move_in_fault_with_the_drives_at_zero(
     start_emulator: Callable[..., Emulator], console: Callable[..., Console]
 ) -> None:
-    c = console(start_emulator("--lockstep", "--fault", "friction_x3").tcp_url, move_timeout_s=2.0)
+    """Friction x3: the table does not follow (the breakaway thrust reaches twice the expected
+    static friction, or the reference runs away from a table at rest), and the console faults
+    on it long before the move's timeout, drives at zero, saying the table is stuck."""
+    c = console(start_emulator("--lockstep", "--fault", "friction_x3").tcp_url)
+    started = c.stage.time_s
     record = _move(c, 300e-6)
     wait_for(lambda: c.mode == "fault", 30, "in fault")
     assert record.status == "failed"
     wait_for(lambda: c.stage.vcm_voltage_v == 0.0, 1, "drive at zero")
     fault = c.loop.snapshot.fault or ""
-    assert "did not finish" in fault or "following error" in fault, fault
+    assert fault.startswith("table stuck: no motion"), fault
+    assert c.stage.time_s - started < 1.0, "detected only after a second of stage time"
 
 
 def test_the_console_reconnects_when_the_emulator_restarts(
