@@ -3,7 +3,7 @@ the target marker, moving live with the stage and coloured by mode.
 
 The table's displacement is magnified (shown in the scene's label) so that micrometres are
 visible on a part 130 mm long. viser listens on loopback only; the scene is updated at up to
-30 Hz, and only when what it shows changes, from the control loop's latest snapshot by a thread of
+15 Hz, and only when what it shows changes, from the control loop's latest snapshot by a thread of
 its own, in one atomic batch per frame.
 """
 
@@ -17,7 +17,7 @@ import viser
 from backend.runtime.loop import ControlLoop
 
 MAGNIFICATION = 100.0  # scene mm per stage mm
-FRAME_S = 1.0 / 30.0
+FRAME_S = 1.0 / 15.0
 STEP_UM = 0.5  # 0.05 mm in the scene: well under a pixel
 MODE_COLOURS = {
     "idle": (150, 150, 150),

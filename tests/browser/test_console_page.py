@@ -397,7 +397,7 @@ def test_the_3d_scene_renders_and_the_table_moves_with_the_stage(
         Image.fromarray(before.astype(np.uint8)).save(screenshots / "browser-3d-scene-0um.png")
 
         move_and_hold(console, 300.0)
-        time.sleep(0.5)  # the scene refreshes at 30 Hz; let its last frames arrive
+        time.sleep(0.5)  # the scene refreshes at 15 Hz; let its last frames arrive
         after = scene_picture(page)
         Image.fromarray(after.astype(np.uint8)).save(screenshots / "browser-3d-scene-300um.png")
         # The PZT block (orange, whatever the mode) rides with the table: 300 um magnified x100
