@@ -1,0 +1,59 @@
+# The compose demo: the device emulator (the simulated stage behind a controller board's wire
+# protocol) and the console driving it over TCP, as two services of one image.
+#
+#   docker compose -f docker/compose.yaml up        (or docker-compose, v1.29+)
+#
+# then open http://localhost:8000. Both services use the host's network (Linux): the console
+# listens on 127.0.0.1 only, which needs no token. To serve other machines, set a token and a
+# host, e.g. PIEZO_CONSOLE_TOKEN=$(openssl rand -hex 16) PIEZO_CONSOLE_HOST=0.0.0.0; every
+# state-changing request then needs "Authorization: Bearer <token>" (the page asks for it).
+# PIEZO_CONSOLE_PORT and PIEZO_EMULATOR_PORT move the two ports (8000 and 7700).
+
+x-image: &image
+  build:
+    context: ..
+    dockerfile: docker/Dockerfile
+  image: piezo-vcm-console:latest
+  network_mode: host
+  init: true
+
+services:
+  emulator:
+    <<: *image
+    command:
+      - piezo-console
+      - emulator
+      - --host=127.0.0.1
+      - --port=${PIEZO_EMULATOR_PORT:-7700}
+      - --lockstep
+    healthcheck:
+      test:
+        - CMD
+        - python3
+        - -c
+        - "import socket; socket.create_connection(('127.0.0.1', ${PIEZO_EMULATOR_PORT:-7700}), 3).close()"
+      interval: 2s
+      timeout: 4s
+      retries: 15
+
+  console:
+    <<: *image
+    command:
+      - piezo-console
+      - serve
+      - --stage=tcp://127.0.0.1:${PIEZO_EMULATOR_PORT:-7700}
+      - --host=${PIEZO_CONSOLE_HOST:-127.0.0.1}
+      - --port=${PIEZO_CONSOLE_PORT:-8000}
+      - --data-dir=/data
+    environment:
+      PIEZO_CONSOLE_TOKEN: ${PIEZO_CONSOLE_TOKEN:-}
+      PIEZO_CONSOLE_PORT: ${PIEZO_CONSOLE_PORT:-8000}
+    volumes:
+      - console-data:/data
+    depends_on:
+      emulator:
+        condition: service_healthy
+    restart: on-failure
+
+volumes:
+  console-data:
