@@ -13,7 +13,8 @@ raises a `ConsoleError` subclass whose message is the server's own text:
 
 The control lease belongs to a client id (the X-Client-Id header, "python-client" unless you
 give one): the first command takes it, and a command from anyone else gets `ConflictError`
-until it is released, taken over or idle for five minutes. Stop and e-stop need no lease.
+until it is released (closing the client does), taken over (`acquire(takeover=True)`) or idle
+for five minutes. Stop and e-stop need no lease.
 """
 
 from __future__ import annotations
@@ -217,6 +218,8 @@ class ConsoleClient:
     token: the bearer token, if the server was started with one.
     client_id: who this client is, for the control lease and the audit log.
     timeout_s: the HTTP timeout of each request, s.
+    release_on_close: close() (and leaving a `with` block) gives back the control lease if
+        this client holds it, so that the next script or the page can take control.
     """
 
     def __init__(
@@ -226,9 +229,11 @@ class ConsoleClient:
         *,
         client_id: str = DEFAULT_CLIENT_ID,
         timeout_s: float = 10.0,
+        release_on_close: bool = True,
     ) -> None:
         self.api_url = _api_url(base_url)
         self.client_id = client_id
+        self.release_on_close = release_on_close
         self._http = httpx.Client(
             base_url=self.api_url, headers=_headers(token, client_id), timeout=timeout_s
         )
@@ -245,6 +250,13 @@ class ConsoleClient:
         self.close()
 
     def close(self) -> None:
+        """Give back the control lease if this client holds it, and close the connection."""
+        if self.release_on_close:
+            try:
+                if self.lease()["holder"] == self.client_id:
+                    self.release()
+            except ConsoleError:
+                pass  # the server is gone or refused: nothing to give back
         self._http.close()
 
     def _request(self, method: str, path: str, body: dict[str, Any] | None = None) -> Any:
@@ -409,9 +421,11 @@ class AsyncConsoleClient:
         *,
         client_id: str = DEFAULT_CLIENT_ID,
         timeout_s: float = 10.0,
+        release_on_close: bool = True,
     ) -> None:
         self.api_url = _api_url(base_url)
         self.client_id = client_id
+        self.release_on_close = release_on_close
         self._http = httpx.AsyncClient(
             base_url=self.api_url, headers=_headers(token, client_id), timeout=timeout_s
         )
@@ -428,6 +442,13 @@ class AsyncConsoleClient:
         await self.aclose()
 
     async def aclose(self) -> None:
+        """Give back the control lease if this client holds it, and close the connection."""
+        if self.release_on_close:
+            try:
+                if (await self.lease())["holder"] == self.client_id:
+                    await self.release()
+            except ConsoleError:
+                pass
         await self._http.aclose()
 
     async def _request(self, method: str, path: str, body: dict[str, Any] | None = None) -> Any:

@@ -65,6 +65,11 @@ stop)
         fi
     fi
     rm -f "$pidfile"
+    # dockerd leaves its network namespace mounted in the exec root: unmount, then remove it.
+    for ns in "$exec_root"/netns/*; do
+        if mountpoint -q "$ns" 2>/dev/null; then umount "$ns" || true; fi
+    done
+    rm -rf "$exec_root" || true
     ;;
 *)
     echo "usage: engine.sh start|stop [DIR]" >&2
