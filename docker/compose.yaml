@@ -13,6 +13,7 @@ x-image: &image
   build:
     context: ..
     dockerfile: docker/Dockerfile
+    network: host  # pip and the npm registry, from inside the build
   image: piezo-vcm-console:latest
   network_mode: host
   init: true
