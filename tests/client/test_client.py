@@ -4,6 +4,7 @@ errors carrying the server's words, recorded runs come back as numpy arrays, tel
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import itertools
 import math
 import time
@@ -196,7 +197,10 @@ def test_the_async_client_moves_refuses_and_streams(server: Server) -> None:
             await client.release()
             return metrics, samples, refused
 
-    metrics, samples, refused = asyncio.run(session())
+    # In a thread of its own: a session-scoped Playwright (the browser tests) keeps an event
+    # loop running on the main thread, where asyncio.run() would refuse to start.
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        metrics, samples, refused = pool.submit(asyncio.run, session()).result(timeout=60)
     assert abs(metrics["final_error_nm"]) <= TOLERANCE_NM
     assert "soft limits" in refused
     assert [s["seq"] for s in samples] == list(range(samples[0]["seq"], samples[0]["seq"] + 100))

@@ -1,7 +1,8 @@
 """The compose demo, end to end, as CI runs it: a Docker engine (started here if none answers),
 the base image (a local Debian stand-in where none can be pulled), the image built, the emulator
-and the console brought up with host networking, the health check, a move through the API to
-within 10 nm, and everything torn down: no container, volume or dockerd of ours left behind.
+and the console brought up with host networking, the health check, the page and its assets, live
+telemetry, a move through the API to within 10 nm, and everything torn down: no container,
+volume or dockerd of ours left behind.
 
 Set PIEZO_SKIP_DOCKER=1 to skip it on a machine that cannot run Docker (it fails otherwise:
 a smoke test that passes without running proves nothing). Timings go to artifacts/.
@@ -9,6 +10,7 @@ a smoke test that passes without running proves nothing). Timings go to artifact
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import socket
@@ -18,6 +20,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import httpx
 import pytest
 
 from backend.client import ConsoleClient, ConsoleError
@@ -127,9 +130,18 @@ def test_the_compose_demo_builds_comes_up_and_moves_the_stage_within_10_nm(
         user = run(["docker", "exec", console_id, "id", "-u"], env, 60).stdout.strip()
         assert user != "0", "the console runs as root in the image"
 
+        base_url = f"http://127.0.0.1:{console_port}"
+        for asset in ("/", "/vendor/uplot/uPlot.iife.min.js", "/static/console.js"):
+            response = httpx.get(base_url + asset, timeout=10)
+            assert response.status_code == 200, (asset, response.text[:200])
+
         t0 = time.monotonic()
-        with ConsoleClient(f"http://127.0.0.1:{console_port}", client_id="smoke") as console:
+        with ConsoleClient(base_url, client_id="smoke") as console:
             assert console.health() == {"status": "ok"}
+            samples = list(itertools.islice(console.telemetry(), 50))
+            assert [s["seq"] for s in samples] == list(
+                range(samples[0]["seq"], samples[0]["seq"] + 50)
+            )
             metrics = console.move(target_um=123.45, timeout_s=30)
             state = console.state()
             back = console.move(by_um=-100.0, timeout_s=30)
