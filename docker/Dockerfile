@@ -13,6 +13,7 @@ COPY frontend/package-lock.json docker/fetch_npm.py /build/
 RUN python3 /build/fetch_npm.py /build/package-lock.json /build/node_modules "${NPM_REGISTRY}"
 
 FROM ${BASE}
+# PIEZO_CONSOLE_PORT is the port the health check asks; compose.yaml sets it with --port.
 ENV VIRTUAL_ENV=/opt/venv \
     PATH=/opt/venv/bin:/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin \
     PYTHONUNBUFFERED=1 \
