@@ -3,7 +3,8 @@
 A real `piezo-console serve` subprocess and Debian's Chromium (headless, through Playwright): the
 page is loaded, the stage moves back and forth between two targets for the whole run, and the page
 itself counts its plot redraws (window.consoleStats). Memory is the JavaScript heap after a forced
-garbage collection, at the start and at the end: a page that keeps what it has drawn grows.
+garbage collection at the start, half-way and at the end: a page that keeps what it has drawn
+grows in the second half as in the first; warm-up (compiled code, caches) does not.
 
 Playwright is a development dependency (`pip install -e '.[dev]'`); Chromium comes from
 `apt-get install -y chromium`, never from `playwright install`.
@@ -76,7 +77,9 @@ def run_bench(seconds: float = 30.0, scene: bool = True, warmup_s: float = 3.0) 
                 frames0 = page.evaluate("() => consoleStats.frames")
                 draw0 = page.evaluate("() => consoleStats.drawMs")
                 t0 = time.monotonic()
-                moves = moving(t0 + seconds)
+                moves = moving(t0 + seconds / 2)
+                heap_mid = heap_mb()
+                moves += moving(t0 + seconds)
                 elapsed = time.monotonic() - t0
                 frames = page.evaluate("() => consoleStats.frames") - frames0
                 draw_ms = page.evaluate("() => consoleStats.drawMs") - draw0
@@ -92,8 +95,10 @@ def run_bench(seconds: float = 30.0, scene: bool = True, warmup_s: float = 3.0) 
         "plot_fps": round(frames / elapsed, 2),
         "draw_ms_mean": round(draw_ms / max(frames, 1), 3),
         "heap_start_mb": round(heap_start, 3),
+        "heap_mid_mb": round(heap_mid, 3),
         "heap_end_mb": round(heap_end, 3),
         "heap_growth_mb": round(heap_end - heap_start, 3),
+        "heap_growth_second_half_mb": round(heap_end - heap_mid, 3),
     }
 
 
@@ -104,7 +109,8 @@ def format_table(r: dict[str, Any]) -> str:
             f"{TARGETS_UM[0]:g} and {TARGETS_UM[1]:g} um, 3D scene {'on' if r['scene'] else 'off'}",
             f"  plot redraws        {r['plot_fps']:8.2f} frames/s   (target >= 20)",
             f"  draw time (mean)    {r['draw_ms_mean']:8.3f} ms per frame (4 plots)",
-            f"  JS heap after GC    {r['heap_start_mb']:8.3f} MB -> {r['heap_end_mb']:.3f} MB "
-            f"({r['heap_growth_mb']:+.3f} MB)",
+            f"  JS heap after GC    {r['heap_start_mb']:8.3f} MB -> {r['heap_mid_mb']:.3f} MB "
+            f"(half-way) -> {r['heap_end_mb']:.3f} MB",
+            f"  second half         {r['heap_growth_second_half_mb']:+8.3f} MB",
         ]
     )
