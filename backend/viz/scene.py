@@ -9,6 +9,8 @@ its own, in one atomic batch per frame.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import threading
 
@@ -35,9 +37,12 @@ M = 1e-3  # scene units are metres; dimensions below in mm
 class StageScene:
     def __init__(self, loop: ControlLoop, host: str = "127.0.0.1", port: int = 0) -> None:
         self.loop = loop
-        self.server = viser.ViserServer(
-            host=host, port=port, label="piezo-vcm stage", verbose=False
-        )
+        # viser prints a banner with its own address whatever `verbose` says; operators must use
+        # the console's address (viser is reached through the API's /viser/ proxy), so hide it.
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server = viser.ViserServer(
+                host=host, port=port, label="piezo-vcm stage", verbose=False
+            )
         scene = self.server.scene
         camera = self.server.initial_camera
         camera.position = (0.04, -0.19, 0.11)
