@@ -27,6 +27,7 @@ from backend.runtime.telemetry import MODE_INDEX, TelemetryRing
 DT_S = 1e-3
 SETTLED_HOLD_TICKS = 200  # in position this long (ms) and a move counts as finished
 JOG_DEADMAN_S = 0.5
+MAX_SAMPLE_GAP_S = 3e-3  # a realtime stage: longer between two readings and the loop faults
 STUCK_TRAVEL_M = 5e-6  # a following-error fault after less travel than this: the table is stuck
 LAG_HISTORY = 1 << 16
 
@@ -140,6 +141,9 @@ class ControlLoop:
         self._in_position_ticks = 0
         self._target_m = math.nan
         self._x1 = self._x2 = math.nan  # the two previous position readings
+        self._prev_time_s = math.inf  # the previous reading's stage time
+        self._prev_gap_s = math.nan  # and the interval before it
+        self._realtime = stage.realtime
         self._on_move_finished = on_move_finished
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
@@ -225,9 +229,24 @@ class ControlLoop:
             reason = f"stage fault: {reading.faults.describe()}"
             self._enter_fault(f"{reason} ({detail})" if detail else reason)
             mode = self._mode
+        # On a board with its own clock the controller's 1 ms steps hold only if every tick
+        # keeps up; a gap means the drives ran unattended for it. Fault rather than steer blind.
+        gap = reading.time_s - self._prev_time_s
+        self._prev_time_s = reading.time_s
+        if self._realtime and gap > MAX_SAMPLE_GAP_S and mode not in ("fault", "estop", "idle"):
+            self._enter_fault(
+                f"control loop fell behind the stage: {gap * 1e3:.1f} ms between samples "
+                f"(limit {MAX_SAMPLE_GAP_S * 1e3:g} ms; use a lockstep stage on a busy machine)"
+            )
+            mode = self._mode
+        # The change of slope between the last two sample intervals, scaled to 1 ms steps (the
+        # second difference when samples are 1 ms apart, as they are but on a realtime board
+        # that was ticked late). NaN, so no alarm, until three readings are in.
         x0, x1, x2 = reading.position_m, self._x1, self._x2
         self._x1, self._x2 = x0, x1
-        jump = abs(x0 - 2.0 * x1 + x2)  # NaN, so no alarm, until three readings are in
+        dt01, dt12 = gap, self._prev_gap_s
+        self._prev_gap_s = gap
+        jump = abs((x0 - x1) / dt01 - (x1 - x2) / dt12) * DT_S if dt01 > 0.0 < dt12 else 0.0
         if jump > self.config.sensor_jump_m and mode not in ("fault", "estop"):
             self._enter_fault(
                 f"sensor implausible: its reading jumped {jump * 1e6:.1f} um in 1 ms "

@@ -123,3 +123,17 @@ def test_the_console_reconnects_when_the_emulator_restarts(
     c.loop.submit(cmd.Reset("test"))
     wait_for(lambda: c.mode == "idle", 5, "idle after reset")
     _settle(c, 50e-6)
+
+
+def test_a_realtime_board_ticked_late_faults_rather_than_steering_blind(
+    start_emulator: Callable[..., Emulator], console: Callable[..., Console]
+) -> None:
+    """A board on its own clock keeps running between exchanges: when replies come 10 ms late,
+    the drives run unattended that long, and the console faults, drives at zero, saying so."""
+    c = console(start_emulator("--realtime", "--fault", "delay_frames=10").tcp_url)
+    assert c.stage.realtime
+    _move(c, 300e-6)
+    wait_for(lambda: c.mode == "fault", 20, "in fault")
+    fault = c.loop.snapshot.fault or ""
+    assert fault.startswith("control loop fell behind the stage:"), fault
+    wait_for(lambda: c.stage.vcm_voltage_v == 0.0, 2, "drive at zero")
