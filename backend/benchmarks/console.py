@@ -4,7 +4,11 @@ A real `piezo-console serve` subprocess and Debian's Chromium (headless, through
 page is loaded, the stage moves back and forth between two targets for the whole run, and the page
 itself counts its plot redraws (window.consoleStats). Memory is the JavaScript heap after a forced
 garbage collection at the start, half-way and at the end: a page that keeps what it has drawn
-grows in the second half as in the first; warm-up (compiled code, caches) does not.
+grows in the second half as in the first; warm-up (compiled code, caches) does not. A residual
+growth of a few kB/s is Chromium's DevTools keeping a record of every request while Playwright is
+attached (a heap snapshot diff shows blink::NetworkResourcesData growing by one entry per GET of
+the page's 200 ms status poll, and no object of the page's own growing); a browser without
+DevTools attached does not keep them.
 
 Playwright is a development dependency (`pip install -e '.[dev]'`); Chromium comes from
 `apt-get install -y chromium`, never from `playwright install`.
