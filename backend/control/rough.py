@@ -111,6 +111,11 @@ class RoughMove:
         return self._profile.r if self._phase == TRACKING else self._start_m
 
     @property
+    def direction(self) -> float:
+        """+1 or -1: the way this move (or jog) goes."""
+        return self._dir
+
+    @property
     def breakaway_force_n(self) -> float:
         """The thrust the breakaway ramp has reached (0 once tracking)."""
         return self._force_n if self._phase == BREAKAWAY else 0.0

@@ -153,8 +153,15 @@ class SwitchingController:
 
     def halt_point(self) -> float:
         """Where a quick stop holds: the table braked at HALT_DECEL_M_S2 from its present
-        velocity (the VCM with dry friction can give several times that)."""
-        return self.stop_point(HALT_DECEL_M_S2)
+        velocity (the VCM with dry friction can give several times that). Never behind the
+        table in the way it was going: a velocity estimate that flickers the other way in a
+        stick-slip must not pull it back."""
+        obs = self._observer
+        if self.mode != ROUGH:
+            return obs.position
+        d = self._rough.direction
+        v = max(d * obs.velocity, 0.0)
+        return obs.position + d * v * v / (2.0 * HALT_DECEL_M_S2)
 
     @property
     def final_target_m(self) -> float:

@@ -20,7 +20,7 @@ import numpy as np
 
 from backend.control.switching import SwitchingController
 from backend.control.tunings import SWITCHING_TUNINGS
-from backend.hardware.stage import Stage, StageFault
+from backend.hardware.stage import Stage, StageFault, StageReading
 from backend.runtime import commands as cmd
 from backend.runtime.telemetry import MODE_INDEX, TelemetryRing
 
@@ -28,6 +28,9 @@ DT_S = 1e-3
 SETTLED_HOLD_TICKS = 200  # in position this long (ms) and a move counts as finished
 JOG_DEADMAN_S = 0.5
 MAX_SAMPLE_GAP_S = 3e-3  # a realtime stage: longer between two readings and the loop faults
+RECOVER_SPEED_M_S = 200e-6  # a reset beyond the sensor's range jogs back in this fast
+RECOVER_S = 3.0  # and faults if the reading is not back in range this soon (wall time)
+RECOVER_IN_RANGE_TICKS = 5  # readings in range before it halts
 STUCK_TRAVEL_M = 5e-6  # a following-error fault after less travel than this: the table is stuck
 LAG_HISTORY = 1 << 16
 
@@ -101,6 +104,8 @@ class MoveRecord:
 class _Jog:
     velocity_m_s: float
     deadline_wall: float
+    recovering: bool = False  # the loop's own jog back into the sensor's range after a reset
+    in_range_ticks: int = 0
 
 
 @dataclass
@@ -224,9 +229,12 @@ class ControlLoop:
         self._last_reading = reading
         ctrl = self._controller
         mode = self._mode
-        if reading.faults and mode not in ("fault", "estop"):
+        faults = reading.faults
+        if self._jog is not None and self._jog.recovering:
+            faults &= ~StageFault.SENSOR_OUT_OF_RANGE  # that is what the recovery is for
+        if faults and mode not in ("fault", "estop"):
             detail = stage.fault_detail()
-            reason = f"stage fault: {reading.faults.describe()}"
+            reason = f"stage fault: {faults.describe()}"
             self._enter_fault(f"{reason} ({detail})" if detail else reason)
             mode = self._mode
         # On a board with its own clock the controller's 1 ms steps hold only if every tick
@@ -291,6 +299,17 @@ class ControlLoop:
                 "twice the static friction expected"
             )
             return
+        jog = self._jog
+        if jog is not None and jog.recovering:
+            in_range = not self._last_reading.faults & StageFault.SENSOR_OUT_OF_RANGE
+            jog.in_range_ticks = jog.in_range_ticks + 1 if in_range else 0
+            if jog.in_range_ticks >= RECOVER_IN_RANGE_TICKS:
+                self._stop("back in the sensor's range")
+            elif wall > jog.deadline_wall:
+                self._enter_fault(
+                    f"recovery failed: still beyond the sensor's range after {RECOVER_S:g} s"
+                )
+            return
         if self._jog is not None:
             self._target_m = ctrl.reference_m
             beyond = ctrl.stop_point()
@@ -344,6 +363,8 @@ class ControlLoop:
                 self._mode = "idle"
                 self._target_m = math.nan
                 self._controller.reset(reading.position_m)
+                if reading.faults == StageFault.SENSOR_OUT_OF_RANGE:
+                    self._recover(reading, wall)
         elif self._mode in ("fault", "estop"):
             if isinstance(c, cmd.Move):
                 self._reject_move(c.move_id, f"refused: stage in {self._mode}")
@@ -374,6 +395,16 @@ class ControlLoop:
             inject = getattr(self.stage, "inject", None)
             if inject is not None:
                 inject(c.fault)
+
+    def _recover(self, reading: StageReading, wall: float) -> None:
+        """The table rests beyond the sensor's range (the reading is pinned at an end): jog
+        slowly back toward the middle, then halt inside the soft limits."""
+        cfg = self.config
+        inward = -1.0 if reading.position_m > 0.5 * (cfg.soft_min_m + cfg.soft_max_m) else 1.0
+        velocity = inward * RECOVER_SPEED_M_S
+        self._jog = _Jog(velocity, wall + RECOVER_S, recovering=True)
+        self._controller.jog(velocity, reading.position_m, reading.coil_current_a)
+        self._mode = "jogging"
 
     def _start_move(self, c: cmd.Move, wall: float) -> None:
         reading = self._last_reading
