@@ -50,13 +50,13 @@ def write_figure(result: RunResult, path: Path, title: str) -> None:
     ax.plot(t, c["target_um"], "k--", lw=0.8, label="target")
     ax.set_ylabel("displacement (um)")
     ax.set_title(title)
-    ax.legend(loc="upper center")
+    ax.legend(loc="upper right")
     # Zoom on the final approach of the first move.
     move = result.moves[0]
     if move.settle_s is not None:
         t0 = t[0] + max(move.settle_s - 0.15, 0.0)
         sel = (t >= t0) & (t <= t0 + 0.3)
-        inset = ax.inset_axes((0.55, 0.08, 0.42, 0.42))
+        inset = ax.inset_axes((0.2, 0.1, 0.3, 0.5))  # below the hold of the first move
         inset.step(t[sel], (c["position_um"][sel] - move.target_um) * 1e3, where="post", lw=0.8)
         inset.axhline(10, color="r", lw=0.5)
         inset.axhline(-10, color="r", lw=0.5)
