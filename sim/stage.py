@@ -25,7 +25,7 @@ from sim.integrator import (
     new_work,
     pzt_voltage,
 )
-from sim.params import StageParams
+from sim.params import P_FC, P_FS, StageParams
 from sim.physics import I_COIL, STATE_SIZE, X_TABLE
 
 MAX_PULSE_WIDTH_S = 1.0
@@ -82,6 +82,19 @@ class SimStage:
     @property
     def time_s(self) -> float:
         return self._t
+
+    def scale_friction(self, factor: float) -> None:
+        """Scale the table's dry friction (Coulomb and static) from now on, the rest of the plant
+        as it is: a jammed or contaminated guide. `params` keeps the nominal values; 1.0
+        restores them."""
+        factor = require_finite("factor", factor)
+        if factor <= 0.0:
+            raise ValueError(f"factor must be > 0, got {factor:g}")
+        p = self.params.vector.copy()
+        p[P_FC] *= factor
+        p[P_FS] *= factor
+        p.flags.writeable = False
+        self._p = p
 
     @property
     def true_state(self) -> NDArray[np.float64]:

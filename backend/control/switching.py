@@ -163,12 +163,6 @@ class SwitchingController:
         v = max(d * obs.velocity, 0.0)
         return obs.position + d * v * v / (2.0 * HALT_DECEL_M_S2)
 
-    @property
-    def final_target_m(self) -> float:
-        """The operator's target (target_m is an intermediate step while approaching a sensor
-        end)."""
-        return self.target_m if math.isnan(self._final_m) else self._final_m
-
     def set_target(self, target_m: float, position_m: float, current_a: float) -> None:
         """A new target: rough if far or moving, else straight to precision. Near a sensor end,
         approached from inside, through a waypoint and precision steps (see END_GUARD_M)."""

@@ -81,12 +81,6 @@ class SimulatedStage(Stage):
         self._injected = StageFault.NONE
 
     def scale_friction(self, factor: float) -> None:
-        """Scale the table's dry friction (Coulomb and static) in the running simulation: a
-        stuck or contaminated guide, for the device emulator's fault injection."""
-        from sim.params import P_FC, P_FS
-
-        vector = self.params.vector.copy()
-        vector[P_FC] *= factor
-        vector[P_FS] *= factor
-        vector.flags.writeable = False
-        self._sim._p = vector
+        """Scale the table's dry friction in the running simulation (1.0: nominal): a stuck or
+        contaminated guide, for the device emulator's fault injection."""
+        self._sim.scale_friction(factor)

@@ -310,10 +310,10 @@ class ControlLoop:
                     f"recovery failed: still beyond the sensor's range after {RECOVER_S:g} s"
                 )
             return
-        if self._jog is not None:
+        if jog is not None:
             self._target_m = ctrl.reference_m
             beyond = ctrl.stop_point()
-            if wall > self._jog.deadline_wall:
+            if wall > jog.deadline_wall:
                 self._stop("continuous jog not renewed within 0.5 s")
             elif not cfg.soft_min_m <= beyond <= cfg.soft_max_m:
                 self._stop("continuous jog reached a soft limit")
