@@ -151,17 +151,17 @@ class SwitchingController:
         v = self._observer.velocity
         return self._observer.position + v * abs(v) / (2.0 * max_decel_m_s2)
 
-    def halt_point(self) -> float:
-        """Where a quick stop holds: the table braked at HALT_DECEL_M_S2 from its present
-        velocity (the VCM with dry friction can give several times that). Never behind the
-        table in the way it was going: a velocity estimate that flickers the other way in a
-        stick-slip must not pull it back."""
-        obs = self._observer
+    def halt_point(self, position_m: float) -> float:
+        """Where a quick stop holds, from the latest reading: the table braked at HALT_DECEL_M_S2
+        from its present velocity (the VCM with dry friction can give several times that).
+        Never behind the table in the way it was going: neither a velocity estimate that
+        flickers the other way in a stick-slip nor the observer's lag in a slip may pull it
+        back."""
         if self.mode != ROUGH:
-            return obs.position
+            return position_m
         d = self._rough.direction
-        v = max(d * obs.velocity, 0.0)
-        return obs.position + d * v * v / (2.0 * HALT_DECEL_M_S2)
+        v = max(d * self._observer.velocity, 0.0)
+        return position_m + d * v * v / (2.0 * HALT_DECEL_M_S2)
 
     def set_target(self, target_m: float, position_m: float, current_a: float) -> None:
         """A new target: rough if far or moving, else straight to precision. Near a sensor end,

@@ -449,8 +449,8 @@ class ControlLoop:
         self._jog = None
         ctrl = self._controller
         cfg = self.config
-        point = min(max(ctrl.halt_point(), cfg.soft_min_m), cfg.soft_max_m)
         reading = self._last_reading
+        point = min(max(ctrl.halt_point(reading.position_m), cfg.soft_min_m), cfg.soft_max_m)
         ctrl.set_target(point, reading.position_m, reading.coil_current_a)
         self._target_m = point
         self._mode = "stopping"

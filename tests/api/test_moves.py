@@ -87,10 +87,10 @@ def _samples_until(ws: Any, done: Any, timeout_s: float) -> list[dict[str, Any]]
     samples: list[dict[str, Any]] = []
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        batch = json.loads(ws.recv(timeout=2.0))["samples"]
-        samples.extend(batch)
-        if any(done(s) for s in batch):
-            return samples
+        for sample in json.loads(ws.recv(timeout=2.0))["samples"]:
+            samples.append(sample)
+            if done(sample):
+                return samples  # up to and with this one, not the rest of its batch
     modes = sorted({s["mode"] for s in samples})
     raise AssertionError(f"condition not seen in telemetry within {timeout_s} s; modes {modes}")
 
