@@ -2,6 +2,14 @@
 
 from sim.params import ParameterError, StageParams
 from sim.physics import derivatives
-from sim.stage import PulseBusyError, Reading, SimStage
+from sim.stage import PulseBusyError, Reading, SimStage, SimulatorStalled
 
-__all__ = ["ParameterError", "PulseBusyError", "Reading", "SimStage", "StageParams", "derivatives"]
+__all__ = [
+    "ParameterError",
+    "PulseBusyError",
+    "Reading",
+    "SimStage",
+    "SimulatorStalled",
+    "StageParams",
+    "derivatives",
+]

@@ -29,9 +29,12 @@ from sim.physics import (
     vcm_amplifier_output,
 )
 
-# Layout of the integrator's work vector (kept by the caller between calls).
-W_H, W_ERR_OLD, W_STEPS, W_REJECTS, W_EVALS = 0, 1, 2, 3, 4
-WORK_SIZE = 5
+# Layout of the integrator's work vector (kept by the caller between calls). W_BUDGET is the
+# number of steps (adaptive, linear or bookkeeping) the integrator may still take before it gives
+# up and returns with the state where it stopped; negative means no limit.
+W_H, W_ERR_OLD, W_STEPS, W_REJECTS, W_EVALS, W_BUDGET = 0, 1, 2, 3, 4, 5
+WORK_SIZE = 6
+ADVANCED, OUT_OF_BUDGET = 0, 1
 H_MAX_S = 2e-4
 H_START_S = 1e-6
 
@@ -88,12 +91,37 @@ def _eval(
     rhs(y, v_vcm, pzt_voltage(t, knots_t, knots_v, n_knots), p, out)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _time_eps(t: float) -> float:
+    """Two instants closer than this are one: a relative 1e-15 (a few ulps at any stage time)."""
+    return 1e-15 * max(1.0, abs(t))
+
+
 @njit(cache=True, nogil=True)
 def _next_stop(t: float, t_end: float, knots_t: NDArray[np.float64], n_knots: int) -> float:
+    """The next waveform corner after t (one within _time_eps of t counts as passed), or t_end."""
+    eps = _time_eps(t_end)
     for i in range(n_knots):
-        if knots_t[i] > t + 1e-15 and knots_t[i] < t_end:
+        if knots_t[i] > t + eps and knots_t[i] < t_end:
             return knots_t[i]
     return t_end
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _spend(work: NDArray[np.float64]) -> bool:
+    """Take one step from the budget; False when it is spent."""
+    budget = work[W_BUDGET]
+    if budget < 0.0:
+        return True
+    if budget < 1.0:
+        return False
+    work[W_BUDGET] = budget - 1.0
+    return True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _spent(work: NDArray[np.float64]) -> bool:
+    return 0.0 <= work[W_BUDGET] < 1.0
 
 
 @njit(cache=True, nogil=True)
@@ -110,10 +138,12 @@ def integrate(
     rtol: float,
     work: NDArray[np.float64],
     k: NDArray[np.float64],
-) -> None:
-    """Advance x in place from t0 to t1 at VCM amplifier input v_cmd and the given PZT waveform.
+) -> float:
+    """Advance x in place from t0 to t1 at VCM amplifier input v_cmd and the given PZT waveform;
+    returns the time reached (t1 unless the step budget ran out).
 
-    `work` carries the step size and statistics between calls; `k` is scratch of shape (10, 6).
+    `work` carries the step size, statistics and the step budget between calls; `k` is scratch
+    of shape (10, 6). With the budget spent it returns early, x at the time it reached.
     """
     n = STATE_SIZE
     k1, k2, k3, k4, k5, k6, k7 = k[0], k[1], k[2], k[3], k[4], k[5], k[6]
@@ -126,10 +156,12 @@ def integrate(
     _eval(t, x, v_cmd, knots_t, knots_v, n_knots, p, k1)
     work[W_EVALS] += 1
     while t < t1:
+        if not _spend(work):
+            break
         t_stop = _next_stop(t, t1, knots_t, n_knots)
         h = min(h_ctrl, H_MAX_S)
         last = False
-        if t + h >= t_stop - 1e-15 * max(1.0, abs(t_stop)):
+        if t + h >= t_stop - _time_eps(t_stop):
             h = t_stop - t
             last = True
         for i in range(n):
@@ -184,11 +216,14 @@ def integrate(
                 raise FloatingPointError("integrator step size underflow")
     work[W_H] = h_ctrl
     work[W_ERR_OLD] = err_old
+    return t
 
 
 def new_work() -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Fresh work vector and scratch for `integrate`."""
-    return np.zeros(WORK_SIZE), np.zeros((10, STATE_SIZE))
+    """Fresh work vector (no step budget) and scratch for `integrate`."""
+    work = np.zeros(WORK_SIZE)
+    work[W_BUDGET] = -1.0
+    return work, np.zeros((10, STATE_SIZE))
 
 
 # Exact linear steps: 15.625 us * 2**k, k = 0..6, so that 1 ms ticks are whole steps.
@@ -275,10 +310,11 @@ def advance(
     gamma: NDArray[np.float64],
     ab: NDArray[np.float64],
     stats: NDArray[np.int64],
-) -> None:
+) -> float:
     """Advance x in place from t0 to t1: exact linear steps where valid, Dormand-Prince elsewhere.
 
     stats counts [linear steps, linear attempts refused]; `work` and `k` are as for `integrate`.
+    Returns the time reached: t1, or earlier if the step budget in `work` ran out.
     """
     linear_ok = p[P_MODEL] == MODEL_ELASTO_PLASTIC
     z_limit = p[P_ZBA] * p[P_FC] / p[P_S0] * (1.0 - 1e-9)
@@ -287,26 +323,32 @@ def advance(
     u_vcm = min(max(v_cmd, -v_lim), v_lim)
     y = k[9]
     h0 = LINEAR_BASE_STEP_S
-    eps = 1e-15 * max(1.0, abs(t1))
+    eps = _time_eps(t1)
     t = t0
     level = LINEAR_LEVELS - 1
     refusals = 0
     while t1 - t > eps:
+        if not _spend(work):
+            return t
         t_seg = _next_stop(t, t1, knots_t, n_knots)
         u_a = pzt_voltage(t, knots_t, knots_v, n_knots)
         u_b = pzt_voltage(0.5 * (t + t_seg), knots_t, knots_v, n_knots)
         if not linear_ok or u_a != u_b:
-            integrate(x, t, t_seg, v_cmd, knots_t, knots_v, n_knots, p, atol, rtol, work, k)
-            t = t_seg
+            t = integrate(x, t, t_seg, v_cmd, knots_t, knots_v, n_knots, p, atol, rtol, work, k)
+            if _spent(work):
+                return t
             continue
         while t_seg - t > eps:
+            if not _spend(work):
+                return t
             rem = t_seg - t
             while level > 0 and h0 * 2**level > rem + eps:
                 level -= 1
             h = h0 * 2**level
             if h > rem + eps:
-                integrate(x, t, t_seg, v_cmd, knots_t, knots_v, n_knots, p, atol, rtol, work, k)
-                t = t_seg
+                t = integrate(x, t, t_seg, v_cmd, knots_t, knots_v, n_knots, p, atol, rtol, work, k)
+                if _spent(work):
+                    return t
             elif _try_linear(x, y, level, u_vcm, u_a, phi, gamma, ab, z_limit, i_limit):
                 for i in range(STATE_SIZE):
                     x[i] = y[i]
@@ -324,8 +366,13 @@ def advance(
                     # the linear step is refused again, so a slide is not chopped into bits.
                     window = min(rem, h * 2**refusals)
                     t_next = t_seg if window >= rem - eps else t + window
-                    integrate(
+                    t = integrate(
                         x, t, t_next, v_cmd, knots_t, knots_v, n_knots, p, atol, rtol, work, k
                     )
-                    t = t_next
+                    if _spent(work):
+                        return t
                     refusals = min(refusals + 1, 4)
+        # The segment ends within eps of its corner: stand on the corner, or the next search for
+        # a corner (which skips those within eps) and this loop would disagree for ever.
+        t = t_seg
+    return t1

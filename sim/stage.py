@@ -8,7 +8,7 @@ against it in simulated time, as fast as the machine allows.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,6 +17,7 @@ from sim.electronics import dac_bipolar, dac_unipolar, gap_sensor, quantize, req
 from sim.integrator import (
     DEFAULT_ATOL,
     DEFAULT_RTOL,
+    W_BUDGET,
     W_EVALS,
     W_REJECTS,
     W_STEPS,
@@ -30,10 +31,25 @@ from sim.physics import I_COIL, STATE_SIZE, X_TABLE
 
 MAX_PULSE_WIDTH_S = 1.0
 NOISE_BLOCK = 4096
+# Integrator steps an advance may take: a floor, plus this many per second advanced. The worst
+# 1 ms seen on the reference plant (a 150 V impact into a slipping table) takes a few hundred;
+# a budget that runs out means the integrator is stuck, which it must never be.
+STEP_BUDGET_MIN = 10_000
+STEP_BUDGET_PER_S = 5_000_000
 
 
 class PulseBusyError(RuntimeError):
     """A PZT pulse was fired while the previous one is still on."""
+
+
+class SimulatorStalled(RuntimeError):  # noqa: N818 - a named fault, as users see it
+    """The integrator spent its step budget without reaching the end of an advance: a defect
+    of the simulator, never of the plant. `replay` is the state before that advance, as plain
+    data (`SimStage.from_replay(replay).advance(replay["duration_s"])` repeats it)."""
+
+    def __init__(self, message: str, replay: dict[str, Any]) -> None:
+        super().__init__(message)
+        self.replay = replay
 
 
 class Reading(NamedTuple):
@@ -77,6 +93,9 @@ class SimStage:
         self._work, self._scratch = new_work()
         self._phi, self._gamma, self._ab = linear_propagators(self.params)
         self._linear_stats = np.zeros(2, dtype=np.int64)
+        self._x_before = np.zeros(STATE_SIZE)
+        self._work_before = np.zeros_like(self._work)
+        self.step_budget_per_s = float(STEP_BUDGET_PER_S)
         self.pulses_fired = 0
 
     @property
@@ -163,13 +182,31 @@ class SimStage:
             self.pulses_fired += 1
         return volts
 
+    def cut_pzt_pulse(self) -> None:
+        """End a running PZT pulse now: the amplifier slews down from where it is, in the same
+        edge time a full-height edge takes, scaled to the height (e-stop, a latched fault)."""
+        if not self.pulse_active:
+            return
+        t = self._t
+        v_now = self.pzt_voltage_v
+        height = max(float(self._knots_v[1]), 1e-12)
+        fall = max(self.params.pzt_edge_s * v_now / height, 1e-9)
+        self._knots_t[:] = (t - 2e-9, t - 1e-9, t, t + fall)
+        self._knots_v[:] = (v_now, v_now, v_now, 0.0)
+
     def advance(self, duration_s: float) -> None:
-        """Let the physics run for duration_s with the commands as they are."""
+        """Let the physics run for duration_s with the commands as they are.
+
+        Raises SimulatorStalled if the integrator cannot get there within its step budget; the
+        stage is then left at the time it reached."""
         duration_s = require_finite("duration_s", duration_s)
         if duration_s < 0.0:
             raise ValueError(f"duration_s must be >= 0, got {duration_s!r}")
         t1 = self._t + duration_s
-        advance(
+        np.copyto(self._x_before, self._x)
+        np.copyto(self._work_before, self._work)
+        self._work[W_BUDGET] = STEP_BUDGET_MIN + self.step_budget_per_s * duration_s
+        reached = advance(
             self._x,
             self._t,
             t1,
@@ -187,7 +224,52 @@ class SimStage:
             self._ab,
             self._linear_stats,
         )
+        if reached < t1:
+            replay = self._replay_state(duration_s)
+            self._t = reached
+            raise SimulatorStalled(
+                f"simulator stalled: the integrator spent its step budget at t = {reached:.9f} s "
+                f"of an advance from {replay['time_s']:.9f} s to {t1:.9f} s",
+                replay,
+            )
         self._t = t1
+
+    def _replay_state(self, duration_s: float) -> dict[str, Any]:
+        """The state before the advance now running, as JSON-ready data."""
+        return {
+            "time_s": self._t,
+            "duration_s": duration_s,
+            "state": self._x_before.tolist(),
+            "vcm_voltage_v": self._vcm_v,
+            "knots_t": self._knots_t.tolist(),
+            "knots_v": self._knots_v.tolist(),
+            "n_knots": self._n_knots,
+            "work": self._work_before.tolist(),
+            "params": self.params.as_dict(),
+            "physics_vector": self._p.tolist(),
+            "atol": self._atol.tolist(),
+            "rtol": self._rtol,
+        }
+
+    @classmethod
+    def from_replay(cls, replay: dict[str, Any]) -> SimStage:
+        """A stage in the state a SimulatorStalled recorded, ready to repeat that advance."""
+        stage = cls(
+            StageParams.from_mapping(replay["params"]),
+            atol=np.array(replay["atol"]),
+            rtol=float(replay["rtol"]),
+        )
+        stage._x[:] = replay["state"]
+        stage._t = float(replay["time_s"])
+        stage._vcm_v = float(replay["vcm_voltage_v"])
+        stage._knots_t[:] = replay["knots_t"]
+        stage._knots_v[:] = replay["knots_v"]
+        stage._n_knots = int(replay["n_knots"])
+        stage._work[:] = replay["work"]
+        p = np.array(replay["physics_vector"], dtype=np.float64)
+        p.flags.writeable = False
+        stage._p = p
+        return stage
 
     def read(self) -> Reading:
         """The sensor and current monitor now."""

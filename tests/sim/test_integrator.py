@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
-from sim import SimStage, StageParams
+from sim import SimStage, SimulatorStalled, StageParams
 from sim.benchmark import Command, pulse_case, run_reference, run_stage, stick_slip_move
 from sim.integrator import (
     DEFAULT_ATOL,
@@ -139,3 +141,81 @@ def test_pzt_waveform_is_piecewise_linear_through_the_knots() -> None:
     samples = [pzt_voltage(t, knots_t, knots_v, 4) for t in (0.5, 1.0, 1.25, 2.0, 3.25, 3.5, 9.0)]
     np.testing.assert_allclose(samples, [0.0, 0.0, 50.0, 100.0, 50.0, 0.0, 0.0])
     assert pzt_voltage(2.0, knots_t, knots_v, 0) == 0.0
+
+
+# The state in which `scenario random --controller paper --count 22 --seed 1` hung for ever: a
+# pulse's falling-edge corner 7e-15 s after the start of a 1 ms advance at t = 32.772 s, closer
+# than the integrator's time tolerance there (3e-14 s) yet farther than the 1e-15 s its corner
+# search used, so neither loop moved time on.
+HANG_REPLAY = {
+    "time_s": 32.77200000001432,
+    "duration_s": 1e-3,
+    "state": [
+        0.00013916116509584138,
+        -0.022503435559037374,
+        0.0001563988304313768,
+        0.0016570901095096136,
+        -1.0234620000351451e-06,
+        -0.25097919029330307,
+    ],
+    "vcm_voltage_v": -0.86395263671875,
+    "knots_t": [32.77000000001433, 32.77002000001433, 32.77200000001433, 32.77202000001433],
+    "knots_v": [0.0, 149.99771118164062, 149.99771118164062, 0.0],
+    "n_knots": 4,
+    "work": [7.259001296526213e-06, 0.047829118883552735, 0.0, 0.0, 0.0, -1.0],
+    "params": StageParams.reference().as_dict(),
+    "physics_vector": StageParams.reference().vector.tolist(),
+    "atol": DEFAULT_ATOL.tolist(),
+    "rtol": DEFAULT_RTOL,
+}
+
+
+def test_a_pulse_corner_within_rounding_of_a_tick_does_not_hang_the_integrator() -> None:
+    stage = SimStage.from_replay(HANG_REPLAY)
+    stage.advance(1e-3)
+    assert stage.time_s == pytest.approx(32.77300000001432, abs=1e-12)
+    assert stage.integrator_stats["steps"] < 500
+    assert not stage.pulse_active or stage.pzt_voltage_v < 150.0
+
+
+def test_paper_controller_random_moves_run_past_the_move_that_hung() -> None:
+    from backend.scenario.runner import random_targets, run_moves
+
+    result = run_moves("paper", random_targets(24, 1), 1.5, seed=1, start_m=250e-6)
+    assert len(result.moves) == 24
+    assert result.sim_time_s == pytest.approx(36.0)
+
+
+def test_a_spent_step_budget_is_a_named_fault_with_a_replayable_state() -> None:
+    stage = SimStage()
+    stage.set_vcm_voltage(3.0)
+    stage.advance(0.01)
+    stage.fire_pzt_pulse(100.0, 1e-3)
+    stage.step_budget_per_s = 0.0  # only the floor: far too few steps for 1 s with a pulse
+    with pytest.raises(SimulatorStalled, match="step budget") as caught:
+        stage.advance(1.0)
+    replay = caught.value.replay
+    assert replay["time_s"] == pytest.approx(0.01)
+    assert 0.01 < stage.time_s < 1.01  # left where the integrator got to, not at the end
+    again = SimStage.from_replay(json.loads(json.dumps(replay)))  # survives a JSON file
+    again.advance(replay["duration_s"])
+    reference = SimStage()
+    reference.set_vcm_voltage(3.0)
+    reference.advance(0.01)
+    reference.fire_pzt_pulse(100.0, 1e-3)
+    reference.advance(1.0)
+    assert again.time_s == pytest.approx(1.01)
+    assert again.true_position_m == pytest.approx(reference.true_position_m, abs=1e-12)
+
+
+def test_cutting_a_pulse_slews_the_pzt_down_from_where_it_is() -> None:
+    stage = SimStage()
+    stage.fire_pzt_pulse(100.0, 2e-3)
+    stage.advance(1e-3)
+    assert stage.pzt_voltage_v == pytest.approx(100.0, rel=1e-3)
+    stage.cut_pzt_pulse()
+    stage.advance(10e-6)
+    assert 40.0 < stage.pzt_voltage_v < 60.0  # half way down a 20 us edge
+    stage.advance(10e-6 + 1e-9)
+    assert stage.pzt_voltage_v == 0.0
+    assert not stage.pulse_active
