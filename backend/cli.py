@@ -167,7 +167,9 @@ def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from backend.api.app import Settings, create_app
-    from backend.hardware.sim_stage import SimulatedStage
+    from backend.runtime.loopproc import LoopStartError
+    from backend.runtime.service import AxisSpec, ConsoleService
+    from backend.runtime.worker import StageSpec
 
     token = args.token or os.environ.get("PIEZO_CONSOLE_TOKEN") or None
     try:
@@ -181,8 +183,19 @@ def _serve(args: argparse.Namespace) -> int:
         )
     if not 0 <= args.port <= 65535:
         raise _UsageError(f"--port must be 0..65535, got {args.port}")
+    if not 1 <= args.horizon_ms <= 200:
+        raise _UsageError(f"--horizon-ms must be 1..200, got {args.horizon_ms}")
+    if not 0 <= args.rt_priority <= 99:
+        raise _UsageError(f"--rt-priority must be 0..99 (0: do not ask), got {args.rt_priority}")
     params = _load_plant(args.plant)
-    device = _open_device(args.stage) if args.stage != "sim" else None
+    if args.stage != "sim":
+        _check_stage_url(args.stage)
+    stage = StageSpec(
+        url=args.stage,
+        plant=params.as_dict() if args.plant else None,
+        seed=args.seed,
+        horizon_ticks=args.horizon_ms,
+    )
     data_dir = Path(args.data_dir)
     try:
         data_dir.mkdir(parents=True, exist_ok=True)
@@ -199,22 +212,38 @@ def _serve(args: argparse.Namespace) -> int:
         sock.bind((args.host, args.port))
     except OSError as exc:
         raise _UsageError(f"cannot listen on {args.host}:{args.port}: {exc.strerror}") from None
+    service = ConsoleService(
+        [AxisSpec("x", stage, (params.sensor_min_m, params.sensor_max_m))],
+        data_dir,
+        rt_priority=args.rt_priority or None,
+    )
+    try:
+        service.start()
+    except LoopStartError as exc:
+        sock.close()
+        service.close()
+        where = f"--stage {args.stage}" if args.stage != "sim" else "the simulated stage"
+        raise _UsageError(f"{where}: {exc}") from None
     sock.listen(128)
     port = sock.getsockname()[1]
-    settings = Settings(
-        data_dir=data_dir,
-        token=token,
-        sensor_range_m=(params.sensor_min_m, params.sensor_max_m),
-        viser=not args.no_viser,
-    )
-    if device is not None:
-        app = create_app(settings, lambda: device)
-    else:
-        app = create_app(settings, lambda: SimulatedStage(params, seed=args.seed))
+    app = create_app(Settings(token=token, viser=not args.no_viser), service)
     host = f"[{args.host}]" if family == socket.AF_INET6 else args.host
+    ready = service.ready["x"]
+    stage_text = ready.stage_url if args.stage != "sim" else "simulator"
     print(
         f"piezo-console: console at http://{host}:{port}/  (API /api/v1, docs /docs; "
-        f"stage: {device.url if device is not None else 'simulator'}; data: {data_dir})",
+        f"stage: {stage_text}; data: {data_dir})",
+        flush=True,
+    )
+    board = ""
+    if args.stage != "sim":
+        board = (
+            f"; the board runs on its own clock, {ready.horizon_ticks} ms of commands ahead"
+            if ready.board_realtime
+            else "; the board runs in lockstep"
+        )
+    print(
+        f"piezo-console: axis x: control loop in process {ready.pid}, {ready.realtime_text}{board}",
         flush=True,
     )
     config = uvicorn.Config(app, log_level="warning", lifespan="on", ws_ping_interval=20)
@@ -227,16 +256,14 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _open_device(url: str) -> Any:
-    """The device driver on --stage tcp://HOST:PORT or serial:///dev/X, connected."""
-    from backend.hardware.device import DeviceError, DeviceStage, transport_for
+def _check_stage_url(url: str) -> None:
+    """A board's URL, checked for its form before any process starts."""
+    from backend.hardware.device import transport_for
 
     try:
-        return DeviceStage(transport_for(url))
+        transport_for(url)
     except ValueError as exc:
         raise _UsageError(f"--stage {exc}") from None
-    except DeviceError as exc:
-        raise _UsageError(f"--stage {url}: {exc}") from None
 
 
 def _emulator(args: argparse.Namespace) -> int:
@@ -308,6 +335,18 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--token", help="bearer token for state changes (or PIEZO_CONSOLE_TOKEN)")
     serve.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     serve.add_argument("--no-viser", action="store_true", help="no 3D scene server")
+    serve.add_argument(
+        "--horizon-ms",
+        type=int,
+        default=50,
+        help="a board on its own clock gets this many ms of commands ahead (default 50)",
+    )
+    serve.add_argument(
+        "--rt-priority",
+        type=int,
+        default=50,
+        help="SCHED_FIFO priority asked for the control loop (default 50; 0: do not ask)",
+    )
     serve.set_defaults(run=_serve)
 
     scen = sub.add_parser("scenario", help="run a scenario in simulated time (spec/metrics.md)")

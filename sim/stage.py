@@ -64,7 +64,8 @@ class Reading(NamedTuple):
 class SimStage:
     """The simulated stage. `params` defaults to the reference stage; `seed` fixes sensor noise.
 
-    The stage starts at rest at the reference origin (or at `initial_position_m`)."""
+    The stage starts at rest at the reference origin (or at `initial_position_m`), its clock at 0
+    (or at `start_time_s`: a simulation taking over from another)."""
 
     def __init__(
         self,
@@ -72,6 +73,7 @@ class SimStage:
         seed: int = 0,
         *,
         initial_position_m: float = 0.0,
+        start_time_s: float = 0.0,
         atol: NDArray[np.float64] | None = None,
         rtol: float | None = None,
     ) -> None:
@@ -82,7 +84,7 @@ class SimStage:
         self._x = np.zeros(STATE_SIZE)
         # At rest at initial_position_m: shaft and table together, PZT spring relaxed.
         self._x[0] = self._x[X_TABLE] = require_finite("initial_position_m", initial_position_m)
-        self._t = 0.0
+        self._t = require_finite("start_time_s", start_time_s)
         self._rng = np.random.default_rng(seed)
         self._noise: list[float] = []
         self._noise_next = NOISE_BLOCK

@@ -5,7 +5,7 @@ zero. One uvicorn worker only: a second would start a second control loop on the
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,8 +29,7 @@ from backend.api.routers import (
     viser_proxy,
 )
 from backend.api.routers import telemetry as telemetry_router
-from backend.hardware.stage import Stage
-from backend.runtime.service import ConsoleService, InvalidInput, Refused
+from backend.runtime.service import ConsoleService, InvalidInput, NoAnswer, Refused
 
 PREFIX = "/api/v1"
 FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
@@ -38,28 +37,26 @@ FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
 
 @dataclass(frozen=True, slots=True)
 class Settings:
-    data_dir: Path
     token: str | None = None
-    sensor_range_m: tuple[float, float] = (-10e-6, 490e-6)
     viser: bool = True  # the 3D scene, on loopback; off for headless test servers
     frontend_dir: Path = FRONTEND_DIR
 
 
-def create_app(settings: Settings, make_stage: Callable[[], Stage]) -> FastAPI:
+def create_app(settings: Settings, service: ConsoleService) -> FastAPI:
+    """The app around a started console service; the app's end closes it (drives to zero)."""
+
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        service = ConsoleService(make_stage(), settings.data_dir, settings.sensor_range_m)
-        hub = TelemetryHub(service.ring)
+        hub = TelemetryHub(service.first.ring)
         app.state.console = service
         app.state.hub = hub
         app.state.token = settings.token
-        service.start()
         hub.start(asyncio.get_running_loop())
         scene = None
         if settings.viser:
             from backend.viz.scene import StageScene
 
-            scene = StageScene(service.loop)
+            scene = StageScene(service.first)
             scene.start()
         app.state.scene = scene
         try:
@@ -104,6 +101,12 @@ def create_app(settings: Settings, make_stage: Callable[[], Stage]) -> FastAPI:
     @app.exception_handler(Refused)
     async def refused(_: Request, exc: Refused) -> JSONResponse:
         return JSONResponse(status_code=status.HTTP_409_CONFLICT, content={"detail": str(exc)})
+
+    @app.exception_handler(NoAnswer)
+    async def no_answer(_: Request, exc: NoAnswer) -> JSONResponse:
+        return JSONResponse(
+            status_code=status.HTTP_503_SERVICE_UNAVAILABLE, content={"detail": str(exc)}
+        )
 
     for module in (health, state, moves, jog, motion, config, runs, lease, sim, telemetry_router):
         app.include_router(module.router, prefix=PREFIX)

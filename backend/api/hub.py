@@ -14,7 +14,8 @@ import math
 import threading
 from dataclasses import dataclass, field
 
-from backend.runtime.telemetry import MODES, TelemetryRing
+from backend.records import Mode
+from backend.runtime.telemetry import TelemetryRing
 
 PERIOD_S = 0.025
 QUEUE_MESSAGES = 200  # 5 s of telemetry per client
@@ -68,7 +69,7 @@ class TelemetryHub:
                     "target_um": _finite(g),
                     "vcm_voltage_v": round(float(v), 5),
                     "pzt_voltage_v": round(float(z), 3),
-                    "mode": MODES[int(m)],
+                    "mode": Mode.from_code(int(m)).value,
                     "u_eq_v": round(float(ue), 4),
                     "delta_u_v": round(float(du), 4),
                 }

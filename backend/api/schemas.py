@@ -7,6 +7,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from backend.records import Mode
+
 STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 Finite = float
 
@@ -44,7 +46,7 @@ class ConfigPatch(BaseModel):
     tolerance_nm: Finite | None = Field(None, ge=1.0, le=10_000.0)
     move_timeout_s: Finite | None = Field(None, ge=0.5, le=120.0)
     following_error_um: Finite | None = Field(None, ge=1.0, le=500.0)
-    controller: Literal["hybrid", "paper"] | None = None
+    controller: Literal["hybrid", "paper", "pid"] | None = None
 
 
 class FaultRequest(BaseModel):
@@ -55,17 +57,20 @@ class FaultRequest(BaseModel):
 
 
 class State(BaseModel):
-    mode: str
+    """An axis's latest sample. Every number is null when it is not known (no reading, no
+    target, a lost link), never a stale value."""
+
+    mode: Mode
     position_um: float | None
     target_um: float | None
     error_nm: float | None
     in_position: bool
-    vcm_voltage_v: float
-    pzt_voltage_v: float
-    coil_current_a: float
+    vcm_voltage_v: float | None
+    pzt_voltage_v: float | None
+    coil_current_a: float | None
     fault: str | None
-    time_s: float
+    time_s: float | None
     pulses: int
     seq: int
-    lag_ms: float
+    lag_ms: float | None
     overruns: int

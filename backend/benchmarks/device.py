@@ -17,8 +17,10 @@ from typing import Any
 import numpy as np
 
 from backend.hardware.device import DeviceStage, transport_for
-from backend.runtime import commands as cmd
-from backend.runtime.loop import DT_S, ControlLoop, LoopConfig, MoveRecord
+from backend.hardware.stage import TICK_S, DrivePlan
+from backend.runtime.axis import Axis
+from backend.runtime.commands import ServoConfig
+from backend.runtime.worker import StageSpec
 
 EMULATOR = (sys.executable, "-m", "backend.cli", "emulator", "--port", "0")
 READY = re.compile(r"ready on (tcp://\S+) serial://(\S+)")
@@ -51,15 +53,17 @@ def _figures(rtts_s: np.ndarray) -> dict[str, float]:
 def _latency(url: str, seconds: float) -> dict[str, Any]:
     """EXCHANGEs paced at 1 kHz on absolute deadlines, as the control loop sends them."""
     stage = DeviceStage(transport_for(url))
+    plan = DrivePlan()
     try:
-        n = round(seconds / DT_S)
+        n = round(seconds / TICK_S)
         t0 = time.perf_counter()
         for k in range(n):
-            due = t0 + k * DT_S
+            due = t0 + k * TICK_S
             now = time.perf_counter()
             if now < due:
                 time.sleep(due - now)
-            stage.advance(DT_S)
+            stage.send(plan)
+            stage.advance()
         wall = time.perf_counter() - t0
         stats = stage.link_stats()
         return {
@@ -77,38 +81,39 @@ def _latency(url: str, seconds: float) -> dict[str, Any]:
 
 def _sustain(url: str, seconds: float) -> dict[str, Any]:
     """The control loop in lockstep on the emulator: a move to 200 um, then holding."""
-    stage = DeviceStage(transport_for(url))
-    loop = ControlLoop(stage, LoopConfig(-5e-6, 485e-6))
-    start_s = stage.time_s
+    axis = Axis("x", StageSpec(url=url), ServoConfig(-5e-6, 485e-6), (-10e-6, 490e-6))
     try:
-        loop.start()
-        record = MoveRecord("bench", 200e-6, "bench", time.perf_counter())
-        loop.register_move(record)
-        loop.submit(cmd.Move("bench", 200e-6, "bench"))
+        axis.start()
+        start_s = axis.state().time_s
+        record = axis.move(200e-6, "bench")
         t0 = time.perf_counter()
         time.sleep(seconds)
         wall = time.perf_counter() - t0
+        time.sleep(2 * 0.5)  # the loop's link counters come every 0.5 s
+        snap = axis.state()
+        stats = axis.link or {}
+        lags = axis.shared.lags()
     finally:
-        loop.stop()
-        stage.close()
-    stats = stage.link_stats()
-    snap = loop.snapshot
+        axis.close()
+    replies = int(stats.get("replies", 0))
     return {
         "url": url,
         "wall_s": wall,
         "stage_time_s": snap.time_s - start_s,
-        "exchanges": stats["replies"],
-        "rate_hz": stats["replies"] / wall,
-        "missed": stats["missed"],
-        "retries": stats["retries"],
-        "crc_errors": stats["crc_errors"],
-        "links_lost": stats["links_lost"],
+        "exchanges": replies,
+        "rate_hz": replies / wall,
+        "missed": stats.get("missed"),
+        "retries": stats.get("retries"),
+        "crc_errors": stats.get("crc_errors"),
+        "links_lost": stats.get("links_lost"),
         "loop_overruns": snap.overruns,
-        "loop_lag_p99_ms": float(np.percentile(loop.stats.recent(), 99)) * 1e3,
-        **_figures(stage.rtt_recent_s()),
+        "loop_lag_p99_ms": float(np.percentile(lags, 99)) * 1e3 if lags.size else 0.0,
+        "rtt_median_ms": stats.get("rtt_median_ms"),
+        "rtt_p99_ms": stats.get("rtt_p99_ms"),
+        "rtt_max_ms": stats.get("rtt_max_ms"),
         "move": record.status,
-        "final_mode": snap.mode,
-        "final_error_nm": snap.error_nm,
+        "final_mode": str(snap.mode),
+        "final_error_nm": (snap.target_m - snap.position_m) * 1e9,
         "fault": snap.fault,
     }
 

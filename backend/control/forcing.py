@@ -8,6 +8,8 @@ steady value. With tau_f >= L/R it passes the voltage through unchanged.
 
 from __future__ import annotations
 
+from typing import Any
+
 
 class CoilForcing:
     __slots__ = ("_gain", "_rate", "_state")
@@ -28,3 +30,12 @@ class CoilForcing:
         out = self._state + self._gain * (steady_v - self._state)
         self._state += (steady_v - self._state) * self._rate
         return out
+
+    def predict(self, out: Any, first: int, count: int, steady_v: float, limit_v: float) -> None:
+        """out[first:count]: the voltages the next updates would give for a steady_v held, as
+        the last update left the filter (its state is not changed)."""
+        state, gain, rate = self._state, self._gain, self._rate
+        for k in range(first, count):
+            v = state + gain * (steady_v - state)
+            out[k] = min(max(v, -limit_v), limit_v)
+            state += (steady_v - state) * rate

@@ -14,6 +14,7 @@ approach from the other side.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from backend.control.forcing import CoilForcing
 from backend.control.model import NominalModel
@@ -66,7 +67,7 @@ class ImpactForceController:
         "vcm_voltage_v",
     )
 
-    def __init__(self, model: NominalModel, tuning: IfcTuning) -> None:
+    def __init__(self, model: NominalModel, tuning: IfcTuning, dt_s: float) -> None:
         self._model = model
         self._tune = tuning
         self._k = [tuning.step_gain_m, tuning.step_gain_m]  # forward, backward
@@ -77,7 +78,7 @@ class ImpactForceController:
         self._trim_df = 0.0
         self._trim_y0 = 0.0
         tau_l = model.coil_time_constant_s
-        self._forcing = CoilForcing(tau_l, tuning.forcing_time_constant_s, 1e-3)
+        self._forcing = CoilForcing(tau_l, tuning.forcing_time_constant_s, dt_s)
         self._phase = SETTLE
         self._ticks = 0
         self._y_before = 0.0
@@ -208,6 +209,27 @@ class ImpactForceController:
             self._k[i] *= ratio**0.7
         elif self._pulse_v < self._model.pzt_voltage_max_v:
             self._k[i] *= 0.6  # barely moved: the model overestimates; drive harder next time
+
+    def resync(self, current_a: float) -> None:
+        """After ticks whose drive the board played from a plan: the forcing from the current
+        measured now, and a thrust change decided meanwhile settles from now on (it was only
+        applied now)."""
+        self._forcing.reset(current_a * self._model.resistance_ohm)
+        if self._phase == SETTLE:
+            self._ticks = 0
+
+    def cancel_pulse(self) -> None:
+        """The pulse just decided was not fired (its plan reached the board too late): decide
+        again, and learn nothing from a step that did not happen."""
+        if self._phase == AFTER_PULSE:
+            self.pulses -= 1
+            self._phase = DECIDE
+            self._ticks = 0
+
+    def predict(self, out: Any, count: int) -> None:
+        """out[1:count]: the thrust's drive on the coming ticks (the coil forcing played on)."""
+        steady = self._model.volts_for_force(self._force_n)
+        self._forcing.predict(out, 1, count, steady, self._model.vcm_voltage_limit_v)
 
     def _drive_vcm(self) -> None:
         """Voltage for the commanded force, with forcing that speeds up the coil current."""

@@ -75,6 +75,22 @@ class Ivsc:
         self.move_sign = move_sign
         self._forcing.reset(current_a * self._model.resistance_ohm)
 
+    def resync(self, current_a: float) -> None:
+        """The friction feedforward's coil forcing from the current measured now."""
+        self._forcing.reset(current_a * self._model.resistance_ohm)
+
+    def feedforward(self, r_v: float, r_a: float, r_j: float) -> float:
+        """The steady drive on the reference itself (no tracking error): eq. 9 inverted along
+        the reference, with the Stribeck friction at its speed, without the coil forcing's
+        transient. The prediction of the drive for ticks whose readings have not come."""
+        # Friction is fed forward only while the reference moves: at rest a friction push is
+        # a breakaway, which only feedback may decide.
+        friction_v = 0.0
+        if abs(r_v) > self._v_moving:
+            direction = 1.0 if r_v > 0.0 else -1.0
+            friction_v = self._r_over_kv * direction * self._model.stribeck(abs(r_v))
+        return (self._a2 * r_v + self._a3 * r_a + r_j) / self._b + friction_v
+
     def update(
         self, r: float, r_v: float, r_a: float, r_j: float, x1: float, x2: float, x3: float
     ) -> float:

@@ -12,6 +12,7 @@ triple-pole response, or a constant-velocity ramp for a continuous jog.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from backend.control.forcing import CoilForcing
 from backend.control.ivsc import Ivsc
@@ -19,6 +20,7 @@ from backend.control.model import NominalModel
 from backend.control.profile import Profile, QuinticProfile, RampProfile, TriplePoleProfile
 
 BREAKAWAY, TRACKING = 0, 1
+HOLD_TICKS = 3  # predictions that keep this tick's drive: the plan's normal transport delay
 # A table that has not broken away at this multiple of the static friction it was expected to
 # have is stuck (a jammed guide, a crash into something): the supervisor faults on it.
 STALL_FACTOR = 2.0
@@ -168,6 +170,60 @@ class RoughMove:
         self._t = 0.0
         self._ivsc.start(0.0, 0.0, 0.0, self._dir, current_a)
         self._phase = TRACKING
+
+    def resync(self, current_a: float) -> None:
+        """After ticks whose drive the board played from a plan, not from this law: the coil
+        forcing starts again from the current measured now."""
+        steady = current_a * self._model.resistance_ohm
+        self._forcing.reset(steady)
+        self._ivsc.resync(current_a)
+
+    def predict(self, out: Any, count: int, current_a: float, velocity_m_s: float) -> None:
+        """out[1:count]: the drive of the coming ticks had their readings not come (a board
+        on its own clock plays them while the console is late). The first HOLD_TICKS keep this
+        tick's drive (a plan reaches the board a tick or so after its reading, normally); then
+        a servo on the coil model takes the current to the one the reference needs (its mass
+        times acceleration plus damping and friction; while breaking away, the thrust reached
+        so far). Open loop in position but bounded in force: a feedback correction replayed
+        blind for tens of ms would throw the table (it did, by hundreds of um)."""
+        m = self._model
+        limit = m.vcm_voltage_limit_v
+        u0 = float(out[0])
+        dt = self._dt
+        hold = min(HOLD_TICKS, count)
+        for k in range(1, hold):
+            out[k] = u0
+        if hold >= count:
+            return
+        r, l_h, kv, km = (
+            m.resistance_ohm,
+            m.inductance_h,
+            m.force_constant_n_per_a,
+            m.back_emf_vs_per_m,
+        )
+        tau = max(self._tune.forcing_time_constant_s, dt)
+        current, speed = current_a, velocity_m_s
+        for _ in range(hold):  # the coil under the held drive
+            current += (u0 - r * current - km * speed) * dt / l_h
+        tracking = self._phase == TRACKING
+        prof = self._profile
+        used_t = self._t - dt  # the sample the last update drove on
+        for k in range(hold, count):
+            if tracking:
+                prof.sample(used_t + k * dt)
+                speed = prof.v
+                force = m.total_mass_kg * prof.a + m.damping_ns_per_m * prof.v
+                if abs(prof.v) > 0.2 * m.stribeck_velocity_m_per_s:
+                    force += (1.0 if prof.v > 0.0 else -1.0) * m.stribeck(abs(prof.v))
+            else:
+                force = self._dir * self._force_n
+            wanted = force / kv
+            v = r * wanted + km * speed + l_h * (wanted - current) / tau
+            v = min(max(v, -limit), limit)
+            out[k] = v
+            current += (v - r * current - km * speed) * dt / l_h
+        if tracking:
+            prof.sample(used_t)
 
     def update(
         self, position_m: float, velocity_m_s: float, acceleration_m_s2: float, current_a: float

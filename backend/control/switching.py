@@ -12,14 +12,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from backend.control.estimator import RigidObserver
 from backend.control.ifc import IfcTuning, ImpactForceController
 from backend.control.model import NominalModel
 from backend.control.rough import RoughMove, RoughTuning
+from backend.hardware.stage import TICK_S
+from backend.records import Mode
 
-IDLE, ROUGH, PRECISION, HOLDING = "idle", "rough", "precision", "holding"
-DT_S = 1e-3
+IDLE, ROUGH, PRECISION, HOLDING = Mode.IDLE, Mode.ROUGH, Mode.PRECISION, Mode.HOLDING
 HOLD_TOLERANCE_M = 10e-9 * (1 + 1e-6)
 # A rough move can overshoot by tens of micrometres, and past a sensor end the controller is
 # blind. A target this close to an end, approached from inside, is reached in two parts: a rough
@@ -44,6 +46,7 @@ class SwitchingTuning:
 
 class SwitchingController:
     __slots__ = (
+        "_current_a",
         "_final_m",
         "_friction_n",
         "_friction_w",
@@ -61,23 +64,30 @@ class SwitchingController:
         "vcm_voltage_v",
     )
 
-    def __init__(self, tuning: SwitchingTuning, model: NominalModel | None = None) -> None:
+    def __init__(
+        self, tuning: SwitchingTuning, model: NominalModel | None = None, dt_s: float = TICK_S
+    ) -> None:
         self._model = model or NominalModel.reference()
         self._tune = tuning
         m = self._model
-        self._observer = RigidObserver.kinematic(DT_S, tuning.observer_bandwidth_rad_s)
-        self._rough = RoughMove(m, tuning.rough, DT_S)
-        self._ifc = ImpactForceController(m, tuning.ifc)
+        self._observer = RigidObserver.kinematic(dt_s, tuning.observer_bandwidth_rad_s)
+        self._rough = RoughMove(m, tuning.rough, dt_s)
+        self._ifc = ImpactForceController(m, tuning.ifc, dt_s)
         self._friction_n = m.coulomb_friction_n
         self._friction_w = 0.0
         self._still = 0
         self._jogging = False
         self._final_m = math.nan  # the operator's target while stepping toward it near an end
-        self.mode = IDLE
+        self._current_a = 0.0
+        self.mode: Mode = IDLE
         self.target_m = 0.0
         self.vcm_voltage_v = 0.0
         self.pulse_amplitude_v = 0.0
         self.pulse_width_s = tuning.ifc.pulse_width_s
+
+    @property
+    def name(self) -> str:
+        return self._tune.name
 
     @property
     def tuning(self) -> SwitchingTuning:
@@ -215,6 +225,7 @@ class SwitchingController:
 
     def tick(self, position_m: float, current_a: float) -> None:
         """One 1 ms sample: update the estimate, then the commands of the active law."""
+        self._current_a = current_a
         obs = self._observer
         obs.update(position_m, current_a)
         tune = self._tune
@@ -267,6 +278,35 @@ class SwitchingController:
                     self._enter_precision(position_m, current_a)
             if abs(self.target_m - position_m) >= 2.0 * tune.switch_error_m:
                 self._enter_rough(position_m, current_a)  # disturbed far away: start over
+
+    def predict(self, out: Any, count: int) -> None:
+        """out[0] = this tick's drive, out[1:count] the drives expected on the ticks after it if
+        their readings do not come in time (a board plays them out): the rough move's
+        feedforward along its reference, the precision thrust's coil forcing, else the drive
+        held."""
+        out[0] = self.vcm_voltage_v
+        if count <= 1:
+            return
+        if self.mode == ROUGH:
+            self._rough.predict(out, count, self._current_a, self._observer.velocity)
+        elif self.mode in (PRECISION, HOLDING):
+            self._ifc.predict(out, count)
+        else:
+            for k in range(1, count):
+                out[k] = self.vcm_voltage_v
+
+    def resync(self, current_a: float) -> None:
+        """The last ticks' drive came from a plan the board played (the console was late), not
+        from this tick's law: align the law's coil models with the current measured now."""
+        if self.mode == ROUGH:
+            self._rough.resync(current_a)
+        elif self.mode in (PRECISION, HOLDING):
+            self._ifc.resync(current_a)
+
+    def cancel_pulse(self) -> None:
+        """The pulse of this tick was not fired: the precision law decides again."""
+        self.pulse_amplitude_v = 0.0
+        self._ifc.cancel_pulse()
 
     def _acceleration(self, v: float, current_a: float) -> float:
         """Table acceleration from the measured current and the friction model: the observer's

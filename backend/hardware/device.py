@@ -1,11 +1,12 @@
 """A real stage: a controller board over the wire protocol (docs/protocol.md), by TCP or serial.
 
 `DeviceStage` implements the same Stage interface as the simulator. One control tick is one
-EXCHANGE round trip, made in advance(): the commands the loop set during the tick go out, and the
-board's state comes back for the next tick's read(). A reply that does not come within the
-timeout is asked for again with the same sequence number (the board answers a repeat without
-acting twice); after the last try the link counts as lost, read() reports
-StageFault.COMMUNICATION with the reason, and advance() reconnects with backoff. The fault stays
+EXCHANGE round trip, made in advance(): the plan the loop sent (the next tick's command and,
+for a board on its own clock, the predicted ones after it) goes out, and the board's state
+comes back with every reading it took since the newest one the console has. A reply that does
+not come within the timeout is asked for again with the same sequence number (the board answers
+a repeat without acting twice); after the last try the link counts as lost, the readings report
+StageFault.COMMUNICATION with no position, and advance() reconnects with backoff. The fault stays
 latched after reconnection until the operator's reset.
 """
 
@@ -16,6 +17,7 @@ import queue
 import select
 import socket
 import time
+import zlib
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any
@@ -25,9 +27,10 @@ import numpy as np
 
 from backend.hardware import protocol as pr
 from backend.hardware.protocol import MsgType
-from backend.hardware.stage import Stage, StageFault, StageReading
+from backend.hardware.stage import KEEPALIVE_S, TICK_S, DrivePlan, Stage, StageFault
 
 RTT_HISTORY = 1 << 17
+DEFAULT_HORIZON_TICKS = 50  # 50 ms of planned commands: beyond the worst host lateness seen
 # The console's fault names (as the simulator's) onto the board's injectable faults.
 CONSOLE_FAULTS = {
     "sensor_dropout": pr.Fault.SENSOR_DROPOUT,
@@ -195,7 +198,11 @@ class DeviceStage(Stage):
         reply_timeout_s: float = 0.1,
         tries: int = 3,
         backoff_s: tuple[float, float] = (0.05, 2.0),
+        horizon_ticks: int = DEFAULT_HORIZON_TICKS,
     ) -> None:
+        super().__init__(batch=pr.MAX_READINGS)
+        if not 1 <= horizon_ticks <= pr.MAX_PLAN:
+            raise ValueError(f"horizon_ticks must be 1..{pr.MAX_PLAN}, got {horizon_ticks}")
         self.transport = transport
         self.url = transport.url
         self.reply_timeout_s = reply_timeout_s
@@ -204,20 +211,28 @@ class DeviceStage(Stage):
         self.counters = LinkCounters()
         self.rtts_s = np.zeros(RTT_HISTORY)
         self.rtt_count = 0
+        self.depths = np.zeros(pr.DEPTH_NONE + 1, dtype=np.int64)  # plan index played, per tick
+        self._horizon = horizon_ticks
         self._decoder = pr.StreamDecoder()
         self._encoder = pr.ExchangeEncoder()
+        self._packed = False
+        self._zero = DrivePlan()
         self._seq = 0
-        self._vcm_v = 0.0
-        self._pulse: tuple[float, float] | None = None
+        self._have_tick = -1
+        self._new = 0
+        self._pulse: tuple[int, float, float] | None = None  # id, amplitude, width: in flight
+        self._pulse_tick = 0
+        self._pulse_id = 0
+        self._board_dropped = 0
         self._controls: queue.SimpleQueue[tuple[int, int, float]] = queue.SimpleQueue()
         self._link_up = False
         self._latched = StageFault.NONE
         self._detail: str | None = None
         self._retry_at = 0.0
         self._backoff = self.backoff_min_s
-        self._state = pr.BoardState(0.0, math.nan, 0.0, 0, 0.0, 0.0, 0)
-        self._next_due: float | None = None
+        self._state = pr.BoardState(0, 0.0, 0, 0, 0, 0, 0, 0, 0)
         self.last_refusal: str | None = None
+        self._other_version_text: str | None = None
         try:
             transport.open()
         except OSError as exc:
@@ -228,9 +243,11 @@ class DeviceStage(Stage):
             MsgType.CONTROL, pr.CONTROL_REQ.pack(pr.ControlOp.CLEAR_LATCHED, 0, 0)
         )
         if state is None:
+            message = self._version_problem() or self._detail or f"no reply from {self.url}"
             transport.close()
-            raise DeviceError(self._detail or f"no reply from the stage at {self.url}")
+            raise DeviceError(message)
         self._realtime = bool(state.flags & pr.FLAG_REALTIME)
+        self._board_dropped = state.pulses_dropped
 
     # --- the Stage interface -----------------------------------------------------------------
     @property
@@ -241,38 +258,56 @@ class DeviceStage(Stage):
     def realtime(self) -> bool:
         return self._realtime
 
-    def read(self) -> StageReading:
-        s = self._state
-        faults = StageFault(s.status) | self._latched
-        if not self._link_up:
-            return StageReading(s.time_s, math.nan, math.nan, faults)
-        return StageReading(s.time_s, s.position_m, s.coil_current_a, faults)
+    @property
+    def horizon_ticks(self) -> int:
+        return self._horizon if self._realtime else 1
 
-    def set_vcm_voltage(self, volts: float) -> float:
-        if not math.isfinite(volts):
-            raise ValueError(f"volts must be finite, got {volts!r}")
-        self._vcm_v = volts
-        return volts
+    def collect(self) -> int:
+        n, self._new = self._new, 0
+        return n
 
-    def fire_pzt_pulse(self, amplitude_v: float, width_s: float) -> float:
-        if not (math.isfinite(amplitude_v) and math.isfinite(width_s)):
-            raise ValueError("amplitude_v and width_s must be finite")
-        self._pulse = (amplitude_v, width_s)
-        return amplitude_v
+    def send(self, plan: DrivePlan) -> None:
+        """Pack the next EXCHANGE: the plan from the newest reading's tick on. A new pulse gets
+        the next id and rides in every plan until the board says it fired or dropped it."""
+        if plan.pulse_amplitude_v > 0.0 and self._pulse is None:
+            self._pulse_id = (self._pulse_id + 1) & 0xFFFFFFFF
+            self._pulse = (self._pulse_id, plan.pulse_amplitude_v, plan.pulse_width_s)
+            self._pulse_tick = self._have_tick  # as soon as it can: late by a tick or two at most
+        pulse_id, amplitude, width = self._pulse if self._pulse is not None else (0, 0.0, 0.0)
+        self._encoder.pack(
+            self._next_seq(),
+            self._have_tick,
+            0 if self._realtime else 1,
+            max(self._have_tick, 0),
+            plan.vcm_v,
+            min(plan.count, self.horizon_ticks),
+            pulse_id,
+            self._pulse_tick,
+            amplitude,
+            width,
+        )
+        self._packed = True
 
     def zero_drives(self) -> None:
-        self._vcm_v = 0.0
         self._pulse = None
+        self._zero.zero(self.horizon_ticks)
+        self.send(self._zero)
 
-    def advance(self, duration_s: float) -> None:
-        """One EXCHANGE: the tick's commands out; in lockstep the board advances duration_s.
-        With a realtime board this first waits for the tick's absolute deadline."""
-        if self._realtime:
-            now = time.perf_counter()
-            due = self._next_due if self._next_due is not None else now
-            if now < due:
-                time.sleep(due - now)
-            self._next_due = max(due, time.perf_counter() - 0.1) + duration_s
+    def refresh(self) -> None:
+        """A board on its own clock: the readings it took since the newest one we have, asked
+        for just before the loop computes (so the plan that follows answers fresh readings)."""
+        if not self._realtime or not self._link_up:
+            return
+        seq = self._next_seq()
+        frame = pr.encode(MsgType.READINGS, seq, pr.READINGS_REQ.pack(self._have_tick))
+        reply = self._transact(MsgType.READINGS, seq, frame)
+        if reply is not None:
+            self._take(reply)
+
+    def advance(self) -> None:
+        """The exchange: the packed plan out, the board's state and new readings back. In
+        lockstep the board plays one tick first; on its own clock it has played them already
+        and applies the plan's command for its current tick on arrival."""
         while True:
             try:
                 op, code, value = self._controls.get_nowait()
@@ -280,30 +315,84 @@ class DeviceStage(Stage):
                 break
             self._request(MsgType.CONTROL, pr.CONTROL_REQ.pack(op, code, value))
         if not self._link_up and not self._reconnect():
+            self._blind_tick()
             return
-        amplitude, width = self._pulse if self._pulse is not None else (0.0, 0.0)
-        self._pulse = None
-        seq = self._next_seq()
-        dt = 0.0 if self._realtime else duration_s
-        self._encoder.pack(seq, self._vcm_v, amplitude, width, dt)
-        state = self._transact(MsgType.EXCHANGE, seq, self._encoder.buf)
-        if state is not None:
-            self._state = state
+        if not self._packed:
+            self._zero.zero(self.horizon_ticks)
+            self.send(self._zero)
+        self._packed = False
+        view = self._encoder.buf[: self._encoder.size]
+        seq = pr.HEADER.unpack_from(view, 0)[3]
+        reply = self._transact(MsgType.EXCHANGE, seq, view)
+        if reply is None:
+            self._blind_tick()
+            return
+        self._take(reply)
 
-    @property
-    def pulse_active(self) -> bool:
-        return self._pulse is not None or bool(self._state.flags & pr.FLAG_PULSE_ACTIVE)
+    def _take(self, payload: bytes) -> pr.BoardState:
+        """The state, and the readings after the newest one already taken, appended to those
+        not yet collected."""
+        state, n = pr.parse_state(payload)
+        self._state = state
+        if self._pulse is not None and state.last_pulse_id >= self._pulse[0]:
+            self._pulse = None
+        if state.pulses_dropped != self._board_dropped:
+            self.pulses_dropped += (state.pulses_dropped - self._board_dropped) & 0xFFFFFFFF
+            self._board_dropped = state.pulses_dropped
+        first_tick = state.tick - n + 1
+        latched = int(self._latched)
+        count = self._new
+        room = len(self.readings)
+        for k in range(n):
+            tick = first_tick + k
+            if tick <= self._have_tick:
+                continue
+            position, current, vcm, pzt, status, depth = pr.READING.unpack_from(
+                payload, pr.STATE_HEAD.size + k * pr.READING.size
+            )
+            if count == room:  # more than a batch waiting: keep the newest
+                self.readings.append(self.readings.pop(0))
+                count -= 1
+            r = self.readings[count]
+            r.time_s = tick * TICK_S
+            r.position_m = position
+            r.coil_current_a = current
+            r.vcm_voltage_v = vcm
+            r.pzt_voltage_v = pzt
+            r.faults = status | latched
+            r.plan_depth = depth if depth != pr.DEPTH_NONE else 0
+            self.depths[depth] += 1
+            count += 1
+            self._have_tick = tick
+        self._new = count
+        return state
 
-    @property
-    def vcm_voltage_v(self) -> float:
-        return self._state.vcm_voltage_v
-
-    @property
-    def pzt_voltage_v(self) -> float:
-        return self._state.pzt_voltage_v
+    def _blind_tick(self) -> None:
+        """No reply: one reading that says so (no position), at the next tick's time."""
+        self._new = 0
+        r = self.readings[0]
+        r.time_s = self._state.time_s + TICK_S
+        self._state = self._state._replace(time_s=r.time_s)
+        r.position_m = math.nan
+        r.coil_current_a = math.nan
+        r.vcm_voltage_v = 0.0
+        r.pzt_voltage_v = 0.0
+        r.faults = int(self._latched | StageFault.COMMUNICATION)
+        self._new = 1
 
     def fault_detail(self) -> str | None:
-        return self._detail if self._latched else None
+        if self._latched:
+            return self._detail
+        status = StageFault(self._state.status)
+        if status & StageFault.HORIZON:
+            return (
+                f"the board at {self.url} played the last of its {self._horizon} planned "
+                "commands before the next exchange came: the console fell silent for longer "
+                "than the command horizon"
+            )
+        if status & StageFault.COMMUNICATION:
+            return f"the board at {self.url} heard nothing for its watchdog time"
+        return None
 
     def reset_faults(self) -> None:
         """The operator's reset: acknowledge the latched faults here and on the board."""
@@ -319,11 +408,15 @@ class DeviceStage(Stage):
     def close(self) -> None:
         """Both drives to zero on the board, then the link closed."""
         if self._link_up:
-            self._request(MsgType.SET_VCM, pr.SET_VCM_REQ.pack(0.0))
+            self._request(MsgType.CONTROL, pr.CONTROL_REQ.pack(pr.ControlOp.ZERO_DRIVES, 0, 0))
         self._link_up = False
         self.transport.close()
 
     # --- fault injection on the board (the console's /sim/faults, tests, demos) ---------------
+    @property
+    def can_inject(self) -> bool:
+        return True
+
     def inject(self, fault: str, value: float = 0.0) -> None:
         code = CONSOLE_FAULTS.get(fault) or pr.FAULT_NAMES.get(fault)
         if code is None:
@@ -341,9 +434,17 @@ class DeviceStage(Stage):
         rtts = self.rtt_recent_s()
         stats: dict[str, Any] = {f: getattr(self.counters, f) for f in LinkCounters.__slots__}
         stats["link_up"] = self._link_up
+        stats["url"] = self.url
+        stats["realtime"] = self._realtime
+        stats["horizon_ticks"] = self.horizon_ticks
+        stats["pulses_dropped"] = self.pulses_dropped
         if rtts.size:
             stats["rtt_median_ms"] = float(np.median(rtts)) * 1e3
             stats["rtt_p99_ms"] = float(np.percentile(rtts, 99)) * 1e3
+            stats["rtt_max_ms"] = float(rtts.max()) * 1e3
+        played = np.flatnonzero(self.depths[: pr.DEPTH_NONE])
+        stats["horizon_depths"] = {int(k): int(self.depths[k]) for k in played}
+        stats["ticks_unplanned"] = int(self.depths[pr.DEPTH_NONE])
         return stats
 
     # --- the link ----------------------------------------------------------------------------
@@ -355,13 +456,50 @@ class DeviceStage(Stage):
         if not self._link_up:
             return None
         seq = self._next_seq()
-        state = self._transact(kind, seq, pr.encode(kind, seq, payload))
-        if state is not None:
-            self._state = state
-        return state
+        reply = self._transact(kind, seq, pr.encode(kind, seq, payload))
+        if reply is None:
+            return None
+        return self._take(reply)
 
-    def _transact(self, kind: int, seq: int, frame: bytes | bytearray) -> pr.BoardState | None:
-        """Send, wait, resend with the same seq; None (and the link lost) after the last try."""
+    def _version_problem(self) -> str | None:
+        """Whether the board speaks another protocol version: asked in the oldest framing (a
+        version 1 READ_STATUS), so an old board answers and the message can say so."""
+        if self._decoder.last_bad_seq is None and not self._probe_old_version():
+            return None
+        return (
+            f"the stage at {self.url} speaks another version of the wire protocol: "
+            f"{self._other_version_text or 'unknown'}; this console speaks version "
+            f"{pr.VERSION}. Update the board's firmware (docs/protocol.md) or use a console "
+            "of its version"
+        )
+
+    def _probe_old_version(self) -> bool:
+        probe = bytearray(pr.HEADER_SIZE + pr.CRC_SIZE)
+        pr.HEADER.pack_into(probe, 0, pr.MAGIC, 1, MsgType.READ_STATUS, 0, 0, 0)
+        pr.CRC.pack_into(probe, pr.HEADER_SIZE, zlib.crc32(bytes(probe[: pr.HEADER_SIZE])))
+        try:
+            self.transport.open()
+            self._decoder.clear()
+            self.transport.write(probe)
+            deadline = time.perf_counter() + self.reply_timeout_s
+            while time.perf_counter() < deadline:
+                data = self.transport.read(deadline - time.perf_counter())
+                if not data:
+                    continue
+                self._decoder.feed(data)
+                try:
+                    self._decoder.next()
+                except pr.ProtocolError as exc:
+                    if exc.kind == "version":
+                        self._other_version_text = f"version {exc.version}"
+                        return True
+        except OSError:
+            return False
+        return False
+
+    def _transact(self, kind: int, seq: int, frame: bytes | bytearray) -> bytes | None:
+        """Send, wait, resend with the same seq; the reply's payload, or None (and the link
+        lost) after the last try."""
         counters = self.counters
         transport = self.transport
         want = kind | pr.REPLY
@@ -381,14 +519,18 @@ class DeviceStage(Stage):
                             counters.crc_errors += 1
                         else:
                             counters.protocol_errors += 1
+                        if exc.kind == "version":
+                            self._other_version_text = f"version {exc.version}"
                         continue
                     if reply is None:
                         left = deadline - time.perf_counter()
                         if left <= 0.0:
                             break
-                        data = transport.read(left)
+                        data = transport.read(min(left, KEEPALIVE_S))
                         if data:
                             self._decoder.feed(data)
+                        elif self.keepalive is not None:
+                            self.keepalive()
                         continue
                     if reply.seq != seq:
                         counters.stale += 1
@@ -396,6 +538,9 @@ class DeviceStage(Stage):
                     if reply.msg_type == MsgType.ERROR | pr.REPLY:
                         counters.refused += 1
                         self.last_refusal = reply.payload.decode(errors="replace")
+                        if "wire protocol version" in self.last_refusal:
+                            self._other_version_text = self.last_refusal
+                            self._decoder.last_bad_seq = seq
                         return None
                     if reply.msg_type != want:
                         counters.protocol_errors += 1
@@ -404,7 +549,7 @@ class DeviceStage(Stage):
                     self.rtts_s[self.rtt_count % RTT_HISTORY] = now - sent
                     self.rtt_count += 1
                     counters.replies += 1
-                    return pr.parse_state(reply.payload)
+                    return reply.payload
                 if attempt == 0 and kind == MsgType.EXCHANGE:
                     counters.missed += 1
         except ConnectionError as exc:
@@ -444,6 +589,10 @@ class DeviceStage(Stage):
         state = self._request(MsgType.READ_STATUS, b"")
         if state is None:
             return False
+        if state.tick < self._have_tick:  # a board that restarted counts from zero again
+            self._have_tick = -1
+        self._pulse = None
+        self._board_dropped = state.pulses_dropped
         self._backoff = self.backoff_min_s
         self.counters.reconnects += 1
         return True

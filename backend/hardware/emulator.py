@@ -1,10 +1,12 @@
 """The stage emulator: the simulator served as a controller board over the wire protocol.
 
 It stands in for the real board (DACs, amplifiers, sensor ADC) in a separate process, over real
-TCP sockets and, with a pseudo-terminal pair, a real serial line. In lockstep it advances the
-physics by exactly the interval each EXCHANGE asks for, so runs are deterministic; in realtime it
-runs the physics on the wall clock in 1 ms steps. A heartbeat watchdog on the wall clock zeroes
-both drives when the console falls silent and latches the communication fault until cleared.
+TCP sockets and, with a pseudo-terminal pair, a real serial line. In lockstep it plays exactly
+the ticks each EXCHANGE asks for, so runs are deterministic; in realtime it plays one tick per
+millisecond of its own clock, from the console's plan (the commands for the coming ticks), and
+keeps its readings for the console to collect. Past the plan's end it zeroes both drives and
+latches the horizon fault; a heartbeat watchdog on the wall clock zeroes both drives when the
+console falls silent and latches the communication fault. Both stay latched until cleared.
 
 Faults are injected from the command line (--fault NAME[=VALUE]) or by CONTROL requests.
 """
@@ -24,14 +26,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from backend.hardware import protocol as pr
+from backend.hardware import rtsched
 from backend.hardware.protocol import Fault, MsgType
-from backend.hardware.sim_stage import SimulatedStage
-from backend.hardware.stage import StageFault
-from sim import StageParams
+from backend.hardware.stage import TICK_S, StageFault
+from sim import SimStage, StageParams
 
-TICK_S = 1e-3
-MAX_LOCKSTEP_DT_S = 0.1
+MAX_LOCKSTEP_TICKS = 100
 DEFAULT_WATCHDOG_S = 0.25
+RING = 256  # readings the board keeps for a late console
+READINGS = pr.MAX_READINGS
 DEFAULT_SPIKE_M = 50e-6
 
 # Injected faults the board itself detects and reports, with the status bit each sets.
@@ -49,6 +52,7 @@ DRIVES_OFF = (
     | StageFault.OVER_TEMPERATURE
     | StageFault.CURRENT_LIMIT
     | StageFault.COMMUNICATION
+    | StageFault.HORIZON
 )
 
 
@@ -76,11 +80,17 @@ class BoardCounters:
     dropped: int = 0
     corrupted: int = 0
     watchdog_trips: int = 0
+    horizon_trips: int = 0
+    version_refused: int = 0
 
 
 @dataclass
 class Board:
-    """The board's logic, free of I/O: frames in, reply frames out."""
+    """The board's logic, free of I/O: frames in, reply frames out, one `play()` per tick.
+
+    `tick` numbers the board's readings: reading k is the state at k ms of board time, and the
+    interval from reading k to k + 1 is played with the plan's command for tick k. The newest
+    RING readings are kept, so a late console gets every one it missed."""
 
     params: StageParams
     seed: int = 0
@@ -89,35 +99,51 @@ class Board:
     counters: BoardCounters = field(default_factory=BoardCounters)
 
     def __post_init__(self) -> None:
-        self.stage = SimulatedStage(self.params, seed=self.seed)
+        self.sim = SimStage(self.params, seed=self.seed)
         self.injected: dict[Fault, float] = {}
         self.latched = StageFault.NONE
         self._rng = np.random.default_rng(self.seed + 1)
         self._heard_wall: float | None = None  # the watchdog is armed by the first heartbeat
-        self._frame_count = 0
         self._link_counts: dict[Fault, int] = {}
         self._next_tick: float | None = None
+        self.tick = 0
+        self._pos = np.zeros(RING)
+        self._cur = np.zeros(RING, dtype=np.float32)
+        self._vcm = np.zeros(RING, dtype=np.float32)
+        self._pzt = np.zeros(RING, dtype=np.float32)
+        self._depth = np.full(RING, pr.DEPTH_NONE, dtype=np.uint8)
+        self._status = np.zeros(RING, dtype=np.uint16)
+        self._sub_s = 0.0  # physics already run within the current tick (a plan mid-tick)
+        self._plan_start = 0
+        self._plan_count = 0
+        self._plan_v = np.zeros(pr.MAX_PLAN)
+        self._pulse: tuple[int, int, float, float] | None = None  # id, tick, amplitude, width
+        self.last_pulse_id = 0
+        self.pulses_fired = 0
+        self.pulses_dropped = 0
+        self._out_of_range = False
+        self.sim.advance(0.0)  # load the compiled physics before the first frame
+        self._sample()
 
     # --- faults ------------------------------------------------------------------------------
     def inject(self, fault: Fault, value: float = 0.0) -> None:
         self.injected[fault] = value
         if fault in STATUS_OF and fault not in (Fault.SENSOR_DROPOUT, Fault.SENSOR_OUT_OF_RANGE):
-            self.stage.set_vcm_voltage(0.0)
-        if fault is Fault.PZT_OPEN_CIRCUIT:
-            self.stage.inject("pzt_open_circuit")
+            self._drives_off()
         if fault is Fault.FRICTION_X3:
-            self.stage.scale_friction(3.0)
+            self.sim.scale_friction(3.0)
 
     def clear_injected(self) -> None:
         self.injected.clear()
-        self.stage.clear_faults()
-        self.stage.scale_friction(1.0)
+        self.sim.scale_friction(1.0)
 
     def status(self) -> StageFault:
         bits = self.latched
         for fault, bit in STATUS_OF.items():
             if fault in self.injected:
                 bits |= bit
+        if self._out_of_range:
+            bits |= StageFault.SENSOR_OUT_OF_RANGE
         return bits
 
     def link_fault(self, fault: Fault) -> bool:
@@ -133,11 +159,18 @@ class Board:
     def reply_delay_s(self) -> float:
         return self.injected.get(Fault.DELAY_FRAMES, 0.0) * 1e-3
 
+    def _drives_off(self) -> None:
+        """Both drives to zero at once and the plan dropped: a pulse under way is cut."""
+        self._plan_count = 0
+        self._pulse = None
+        self.sim.set_vcm_voltage(0.0)
+        self.sim.cut_pzt_pulse()
+
     # --- time --------------------------------------------------------------------------------
     def poll(self, now: float) -> None:
         """Wall-clock duties: the watchdog, and the physics in realtime mode."""
         if self._heard_wall is not None and now - self._heard_wall > self.watchdog_s:
-            self.stage.set_vcm_voltage(0.0)
+            self._drives_off()
             self.latched |= StageFault.COMMUNICATION
             self._heard_wall = None
             self.counters.watchdog_trips += 1
@@ -146,7 +179,7 @@ class Board:
                 self._next_tick = now
             steps = 0
             while self._next_tick <= now and steps < 100:
-                self.stage.advance(TICK_S)
+                self.play()
                 self._next_tick += TICK_S
                 steps += 1
             if self._next_tick <= now:  # too far behind: drop the backlog, not the clock
@@ -160,61 +193,140 @@ class Board:
             deadline = min(deadline, self._next_tick)
         return deadline
 
-    # --- frames ------------------------------------------------------------------------------
-    def state(self) -> pr.BoardState:
-        reading = self.stage.read()
-        status = self.status() | reading.faults
-        position = reading.position_m
+    def play(self) -> None:
+        """One tick: the plan's command for it (or zero past the plan's end), a due pulse, the
+        physics for 1 ms, and the reading at its end."""
+        tick = self.tick
+        off = bool(self.status() & DRIVES_OFF)
+        index = tick - self._plan_start
+        depth = pr.DEPTH_NONE
+        vcm = 0.0
+        if self._plan_count:
+            if 0 <= index < self._plan_count:
+                vcm = float(self._plan_v[index])
+                depth = min(index, pr.DEPTH_NONE - 1)
+            elif index >= self._plan_count:
+                # The plan ran out. Driving, that is a lost console: zero and latch; a plan of
+                # zeros (a console at rest) simply ends.
+                if self._plan_v[self._plan_count - 1] != 0.0 or self._pulse is not None:
+                    self.latched |= StageFault.HORIZON
+                    self.counters.horizon_trips += 1
+                self._plan_count = 0
+                self._pulse = None
+                off = True
+        if off:
+            self._drives_off()
+        else:
+            self.sim.set_vcm_voltage(vcm)
+            self._due_pulse(tick)
+        self.sim.advance(TICK_S - self._sub_s)
+        self._sub_s = 0.0
+        self.tick = tick + 1
+        self._depth[self.tick % RING] = depth
+        self._sample()
+
+    def _due_pulse(self, tick: int) -> None:
+        pulse = self._pulse
+        if pulse is None or tick < pulse[1]:
+            return
+        pulse_id, pulse_tick, amplitude, width = pulse
+        self._pulse = None
+        self.last_pulse_id = pulse_id
+        if tick - pulse_tick > pr.PULSE_LATE_TICKS or self.sim.pulse_active:
+            self.pulses_dropped += 1
+            return
+        self.pulses_fired += 1
+        if Fault.PZT_OPEN_CIRCUIT not in self.injected:
+            self.sim.fire_pzt_pulse(amplitude, width)
+
+    def _sample(self) -> None:
+        r = self.sim.read()
+        self._out_of_range = r.out_of_range
+        position = r.position_m
         if Fault.SENSOR_DROPOUT in self.injected:
             position = math.nan
         elif Fault.NOISE_BURST in self.injected:
             spike = self.injected[Fault.NOISE_BURST] or DEFAULT_SPIKE_M
             sign = 1.0 if self._rng.random() < 0.5 else -1.0
             position += sign * spike * (1.0 + float(self._rng.random()))
+        i = self.tick % RING
+        self._pos[i] = position
+        self._cur[i] = r.coil_current_a
+        self._vcm[i] = self.sim.vcm_voltage_v
+        self._pzt[i] = self.sim.pzt_voltage_v
+        self._status[i] = int(self.status())
+
+    # --- frames ------------------------------------------------------------------------------
+    def _phase_s(self, now: float) -> float:
+        """How far into its current tick the board is (0 in lockstep)."""
+        if not self.realtime or self._next_tick is None:
+            return 0.0
+        return min(max(now - (self._next_tick - TICK_S), 0.0), TICK_S * 0.999)
+
+    def state(self, have_tick: int | None = None, now: float = 0.0) -> bytes:
+        """The state payload with the readings after have_tick (None: the newest only)."""
+        first = self.tick if have_tick is None else max(have_tick + 1, self.tick - READINGS + 1)
+        first = min(max(first, self.tick - RING + 1, 0), self.tick + 1)
+        parts = []
+        for k in range(first, self.tick + 1):
+            i = k % RING
+            parts.append(
+                pr.READING.pack(
+                    float(self._pos[i]),
+                    float(self._cur[i]),
+                    float(self._vcm[i]),
+                    float(self._pzt[i]),
+                    int(self._status[i]),
+                    int(self._depth[i]),
+                )
+            )
         flags = pr.FLAG_REALTIME if self.realtime else 0
-        if self.stage.pulse_active:
+        if self.sim.pulse_active:
             flags |= pr.FLAG_PULSE_ACTIVE
-        return pr.BoardState(
-            self.stage.time_s,
-            position,
-            reading.coil_current_a,
-            int(status),
-            self.stage.vcm_voltage_v,
-            self.stage.pzt_voltage_v,
+        plan_left = max(0, self._plan_start + self._plan_count - self.tick - 1)
+        head = pr.BoardState(
+            self.tick,
+            self.tick * TICK_S,
+            int(self.status()),
             flags,
+            self.last_pulse_id,
+            self.pulses_fired,
+            self.pulses_dropped,
+            min(plan_left, 0xFFFF) if self._plan_count else 0,
+            round(self._phase_s(now) * 1e6),
         )
+        return pr.state_payload(head, b"".join(parts), len(parts))
 
     def handle(self, frame: pr.Frame, now: float) -> bytes:
         """Act on one request (already CRC-checked) and return its reply frame."""
         self.counters.frames += 1
-        self._frame_count += 1
         kind = frame.msg_type
-        if kind in (MsgType.EXCHANGE, MsgType.HEARTBEAT, MsgType.SET_VCM, MsgType.FIRE_PZT):
+        if kind in (MsgType.EXCHANGE, MsgType.HEARTBEAT, MsgType.READINGS):
             self._heard_wall = now
         try:
-            self._act(kind, frame.payload)
+            have = self._act(kind, frame.payload, now)
         except (ValueError, pr.ProtocolError) as exc:
             return pr.encode(MsgType.ERROR | pr.REPLY, frame.seq, str(exc).encode()[:200])
-        return pr.encode(kind | pr.REPLY, frame.seq, pr.state_payload(self.state()))
+        return pr.encode(kind | pr.REPLY, frame.seq, self.state(have, now))
 
-    def _act(self, kind: int, payload: bytes) -> None:
-        off = bool(self.status() & DRIVES_OFF)
-        stage = self.stage
+    def _act(self, kind: int, payload: bytes, now: float) -> int | None:
+        """Carry out a request; the newest reading the console has (None: not said)."""
         if kind == MsgType.EXCHANGE:
-            vcm, amplitude, width, dt = _unpack(pr.EXCHANGE_REQ, payload)
+            plan = pr.parse_plan(payload)
+            if plan.advance_ticks > MAX_LOCKSTEP_TICKS:
+                raise ValueError(f"advance_ticks {plan.advance_ticks} exceeds {MAX_LOCKSTEP_TICKS}")
             self.counters.exchanges += 1
-            self._drive(vcm, amplitude, width, off)
-            if not self.realtime and dt > 0.0:
-                if dt > MAX_LOCKSTEP_DT_S:
-                    raise ValueError(f"dt_s {dt:g} exceeds {MAX_LOCKSTEP_DT_S:g} s")
-                stage.advance(dt)
-        elif kind == MsgType.SET_VCM:
-            (vcm,) = _unpack(pr.SET_VCM_REQ, payload)
-            self._drive(vcm, 0.0, 0.0, off)
-        elif kind == MsgType.FIRE_PZT:
-            amplitude, width = _unpack(pr.FIRE_PZT_REQ, payload)
-            self._drive(stage.vcm_voltage_v, amplitude, width, off)
-        elif kind == MsgType.CONTROL:
+            self._install(plan)
+            if self.realtime:
+                self._apply_now(now)
+            else:
+                for _ in range(plan.advance_ticks):
+                    self.play()
+            return plan.have_tick
+        if kind == MsgType.READINGS:
+            (have,) = pr.READINGS_REQ.unpack(_check_size(pr.READINGS_REQ, payload))
+            return int(have)
+        if kind == MsgType.CONTROL:
             op, code, value = pr.CONTROL_REQ.unpack(_check_size(pr.CONTROL_REQ, payload))
             if op == pr.ControlOp.INJECT:
                 try:
@@ -226,18 +338,47 @@ class Board:
                 self.clear_injected()
             elif op == pr.ControlOp.CLEAR_LATCHED:
                 self.latched = StageFault.NONE
+            elif op == pr.ControlOp.ZERO_DRIVES:
+                self._drives_off()
             else:
                 raise ValueError(f"unknown control op {op}")
-        elif kind not in (MsgType.HEARTBEAT, MsgType.READ_SENSOR, MsgType.READ_STATUS):
+            return None
+        if kind not in (MsgType.HEARTBEAT, MsgType.READ_STATUS):
             raise ValueError(f"unknown message type 0x{kind:02x}")
+        return None
 
-    def _drive(self, vcm: float, amplitude: float, width: float, off: bool) -> None:
-        if not (math.isfinite(vcm) and math.isfinite(amplitude) and math.isfinite(width)):
-            raise ValueError("drive values must be finite")
-        stage = self.stage
-        stage.set_vcm_voltage(0.0 if off else vcm)
-        if amplitude > 0.0 and not off and not stage.pulse_active:
-            stage.fire_pzt_pulse(amplitude, width)
+    def _apply_now(self, now: float) -> None:
+        """A plan that came during a tick takes effect at once, as a DAC written on arrival
+        would: the physics runs to this instant on the old command, then on the new one."""
+        phase = self._phase_s(now)
+        if phase > self._sub_s:
+            self.sim.advance(phase - self._sub_s)
+            self._sub_s = phase
+        if self.status() & DRIVES_OFF:
+            return
+        index = self.tick - self._plan_start
+        if 0 <= index < self._plan_count:
+            self.sim.set_vcm_voltage(float(self._plan_v[index]))
+            self._due_pulse(self.tick)
+
+    def _install(self, plan: pr.Plan) -> None:
+        if not all(math.isfinite(v) for v in (plan.pulse_amplitude_v, plan.pulse_width_s)):
+            raise ValueError("pulse values must be finite")
+        if self.status() & DRIVES_OFF:
+            return  # amplifiers off: commands ignored
+        self._plan_start = plan.start
+        self._plan_count = plan.length
+        np.divide(plan.vcm_counts, pr.VCM_COUNTS_PER_V, out=self._plan_v[: plan.length])
+        if plan.pulse_id > self.last_pulse_id and plan.pulse_amplitude_v > 0.0:
+            if not self.params.pzt_edge_s <= plan.pulse_width_s <= 1.0:
+                raise ValueError(f"pulse width {plan.pulse_width_s:g} s out of range")
+            if self._pulse is None or plan.pulse_id > self._pulse[0]:
+                self._pulse = (
+                    plan.pulse_id,
+                    plan.pulse_tick,
+                    float(plan.pulse_amplitude_v),
+                    float(plan.pulse_width_s),
+                )
 
 
 def _check_size(layout: struct.Struct, payload: bytes) -> bytes:
@@ -343,8 +484,15 @@ class EmulatorServer:
         while True:
             try:
                 frame = peer.decoder.next()
-            except pr.ProtocolError:
+            except pr.ProtocolError as exc:
                 board.counters.bad_frames += 1
+                if exc.kind == "version" and exc.version is not None:
+                    # Say so, in this side's version: a console of another version learns why.
+                    board.counters.version_refused += 1
+                    message = pr.version_message(exc.version).encode()
+                    peer.send(
+                        pr.encode(MsgType.ERROR | pr.REPLY, peer.decoder.last_bad_seq or 0, message)
+                    )
                 continue
             if frame is None:
                 return
@@ -409,6 +557,7 @@ def run(
     faults: list[tuple[Fault, float]],
     watchdog_s: float,
     seed: int,
+    rt_priority: int | None = rtsched.DEFAULT_PRIORITY,
 ) -> int:
     """The `piezo-console emulator` process: serve until SIGTERM or SIGINT."""
     import signal
@@ -425,12 +574,16 @@ def run(
     signal.signal(signal.SIGINT, stop)
     where = server.url + (f" serial://{server.serial_path}" if server.serial_path else "")
     mode = "realtime" if realtime else "lockstep"
-    print(f"piezo-console emulator: ready on {where} ({mode})", flush=True)
+    # A board keeps its clock whatever the host does: ask for real-time priority on one.
+    sched = rtsched.make_realtime(rt_priority if realtime else None)
+    clock = f"; {sched.describe()}" if realtime else ""
+    print(f"piezo-console emulator: ready on {where} ({mode}){clock}", flush=True)
     server.serve_forever()
     c = board.counters
     print(
         f"piezo-console emulator: stopped after {c.frames} frames ({c.exchanges} exchanges, "
-        f"{c.repeats} repeats, {c.bad_frames} bad, {c.watchdog_trips} watchdog trips)",
+        f"{c.repeats} repeats, {c.bad_frames} bad, {c.watchdog_trips} watchdog trips, "
+        f"{c.horizon_trips} horizon trips)",
         flush=True,
     )
     return 0

@@ -1,12 +1,16 @@
 """The simulated stage behind the stage interface, with fault injection for tests and demos.
 
-This is the only module of the backend that imports the simulator.
+With the device emulator, the only module of the backend that imports the simulator: everything
+else reaches the plant through the Stage interface, a plant file through `load_plant`.
 """
 
 from __future__ import annotations
 
-from backend.hardware.stage import Stage, StageFault, StageReading
-from sim import SimStage, StageParams
+import math
+from typing import Any
+
+from backend.hardware.stage import TICK_S, DrivePlan, Stage, StageFault
+from sim import ParameterError, SimStage, SimulatorStalled, StageParams
 
 INJECTABLE = {
     "sensor_dropout": StageFault.SENSOR_MISSING,
@@ -16,18 +20,56 @@ INJECTABLE = {
 }
 
 
+class PlantError(ValueError):
+    """A plant parameter file that cannot be used; the message names the key and the rule."""
+
+
+def load_plant(path: str | None) -> StageParams:
+    """The reference plant, or the one a TOML file describes."""
+    if path is None:
+        return StageParams.reference()
+    try:
+        return StageParams.from_toml(path)
+    except ParameterError as exc:
+        raise PlantError(str(exc)) from None
+
+
+def plant_values(params: StageParams | None = None) -> dict[str, Any]:
+    """A plant's parameters as plain values, keyed as in the TOML file (the reference plant by
+    default), with the derived sensor and drive figures a controller's model needs."""
+    p = params or StageParams.reference()
+    values = p.as_dict()
+    values["vcm_voltage_limit_v"] = p.vcm_dac_range_v * p.vcm_amplifier_gain
+    values["pzt_voltage_max_v"] = p.pzt_dac_range_v * p.pzt_amplifier_gain
+    return values
+
+
 class SimulatedStage(Stage):
     name = "simulator"
 
     def __init__(
-        self, params: StageParams | None = None, seed: int = 0, initial_position_m: float = 0.0
+        self,
+        params: StageParams | None = None,
+        seed: int = 0,
+        initial_position_m: float = 0.0,
+        start_time_s: float = 0.0,
     ) -> None:
+        super().__init__(batch=1)
         self.params = params or StageParams.reference()
-        self._sim = SimStage(self.params, seed=seed, initial_position_m=initial_position_m)
+        self._seed = seed
+        self._sim = self._new_sim(initial_position_m, start_time_s)
         self._injected = StageFault.NONE
+        self._fresh = True  # the reading at the start is waiting to be collected
+        self._stalled: str | None = None
+        self.stall_replay: dict[str, Any] | None = None  # taken by whoever writes it out
         # Load the compiled physics now, not in the first control tick.
         self._sim.advance(0.0)
         _ = self._sim.pzt_voltage_v
+
+    def _new_sim(self, position_m: float, time_s: float) -> SimStage:
+        return SimStage(
+            self.params, seed=self._seed, initial_position_m=position_m, start_time_s=time_s
+        )
 
     @property
     def time_s(self) -> float:
@@ -37,28 +79,59 @@ class SimulatedStage(Stage):
     def realtime(self) -> bool:
         return False
 
-    def read(self) -> StageReading:
+    def collect(self) -> int:
+        if not self._fresh:
+            return 0
+        self._fresh = False
         r = self._sim.read()
         faults = self._injected
         if r.out_of_range:
             faults |= StageFault.SENSOR_OUT_OF_RANGE
-        position = float("nan") if faults & StageFault.SENSOR_MISSING else r.position_m
-        return StageReading(r.time_s, position, r.coil_current_a, faults)
+        if self._stalled is not None:
+            faults |= StageFault.SIMULATOR
+        reading = self.readings[0]
+        reading.time_s = r.time_s
+        reading.position_m = math.nan if faults & StageFault.SENSOR_MISSING else r.position_m
+        reading.coil_current_a = r.coil_current_a
+        reading.vcm_voltage_v = self._sim.vcm_voltage_v
+        reading.pzt_voltage_v = self._sim.pzt_voltage_v
+        reading.faults = int(faults)
+        reading.true_position_m = self._sim.true_position_m
+        return 1
 
-    def set_vcm_voltage(self, volts: float) -> float:
-        return self._sim.set_vcm_voltage(volts)
+    def send(self, plan: DrivePlan) -> None:
+        sim = self._sim
+        sim.set_vcm_voltage(float(plan.vcm_v[0]))
+        if (
+            plan.pulse_amplitude_v > 0.0
+            and not sim.pulse_active
+            and not self._injected & StageFault.PZT_DRIVER
+        ):
+            sim.fire_pzt_pulse(plan.pulse_amplitude_v, plan.pulse_width_s)
 
-    def fire_pzt_pulse(self, amplitude_v: float, width_s: float) -> float:
-        if self._injected & StageFault.PZT_DRIVER:
-            return 0.0
-        return self._sim.fire_pzt_pulse(amplitude_v, width_s)
+    def advance(self) -> None:
+        self._fresh = True
+        if self._stalled is not None:
+            return
+        try:
+            self._sim.advance(TICK_S)
+        except SimulatorStalled as exc:
+            self._stalled = str(exc)
+            self.stall_replay = exc.replay
+            self._sim.set_vcm_voltage(0.0)
 
-    def advance(self, duration_s: float) -> None:
-        self._sim.advance(duration_s)
+    def zero_drives(self) -> None:
+        self._sim.set_vcm_voltage(0.0)
+        self._sim.cut_pzt_pulse()
 
-    @property
-    def pulse_active(self) -> bool:
-        return self._sim.pulse_active
+    def fault_detail(self) -> str | None:
+        return self._stalled
+
+    def reset_faults(self) -> None:
+        """After a stalled integrator the simulation starts again at rest where the table was."""
+        if self._stalled is not None:
+            self._sim = self._new_sim(self._sim.true_position_m, self._sim.time_s)
+            self._stalled = None
 
     @property
     def vcm_voltage_v(self) -> float:
@@ -68,8 +141,17 @@ class SimulatedStage(Stage):
     def pzt_voltage_v(self) -> float:
         return self._sim.pzt_voltage_v
 
-    def true_position_m(self) -> float | None:
+    @property
+    def true_position_m(self) -> float:
         return self._sim.true_position_m
+
+    @property
+    def pulses_fired(self) -> int:
+        return self._sim.pulses_fired
+
+    @property
+    def can_inject(self) -> bool:
+        return True
 
     def inject(self, fault: str) -> None:
         """Make the stage report a fault from now on (until clear_faults)."""

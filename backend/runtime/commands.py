@@ -1,55 +1,141 @@
-"""Commands the API hands to the control loop. Validated before they are queued: the loop only
-acts on them."""
+"""What the console tells an axis's servo, and what the servo tells back.
+
+Commands are validated before they are sent; the servo only acts on them (and refuses, with a
+reason, what its state does not allow). Events report a move's start and end and answer the
+commands that wait for an answer (reset, configuration). Plain frozen dataclasses: they cross
+the pipe to the loop process as they are.
+"""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+
+from backend.records import Mode
+
+LIMIT_SLACK_M = 1e-12  # limits are compared to the picometre: float noise is not a violation
+
+
+@dataclass(frozen=True, slots=True)
+class ServoConfig:
+    """An axis's limits and choices, in SI units. The servo applies a new one at a tick."""
+
+    soft_min_m: float
+    soft_max_m: float
+    tolerance_m: float = 10e-9
+    move_timeout_s: float = 5.0
+    following_error_m: float = 200e-6
+    controller: str = "hybrid"
+    # The largest change of the sensor's 1 ms slope the table can make: full VCM force and a
+    # 150 V PZT impact stay well below it; a noisy or spiking sensor goes above.
+    sensor_jump_m: float = 20e-6
+
+    def within(self, position_m: float) -> bool:
+        """Inside the soft limits (to the picometre: 485 um is inside 490 um less 5 um)."""
+        return (
+            math.isfinite(position_m)
+            and self.soft_min_m - LIMIT_SLACK_M <= position_m <= self.soft_max_m + LIMIT_SLACK_M
+        )
 
 
 @dataclass(frozen=True, slots=True)
 class Move:
     move_id: str
     target_m: float
-    client: str
-    relative: bool = False
 
 
 @dataclass(frozen=True, slots=True)
 class JogVelocity:
     velocity_m_s: float
-    client: str
 
 
 @dataclass(frozen=True, slots=True)
 class JogStop:
-    client: str
+    pass
 
 
 @dataclass(frozen=True, slots=True)
 class Stop:
-    client: str
+    pass
 
 
 @dataclass(frozen=True, slots=True)
 class Estop:
-    client: str
+    pass
 
 
 @dataclass(frozen=True, slots=True)
 class Reset:
-    client: str
+    cmd_id: int
+
+
+@dataclass(frozen=True, slots=True)
+class Configure:
+    cmd_id: int
+    config: ServoConfig
 
 
 @dataclass(frozen=True, slots=True)
 class InjectFault:
     fault: str
-    client: str
 
 
 @dataclass(frozen=True, slots=True)
-class SetController:
-    name: str
-    client: str
+class ClearFaults:
+    pass
 
 
-Command = Move | JogVelocity | JogStop | Stop | Estop | Reset | InjectFault | SetController
+@dataclass(frozen=True, slots=True)
+class Shutdown:
+    pass
+
+
+Command = (
+    Move
+    | JogVelocity
+    | JogStop
+    | Stop
+    | Estop
+    | Reset
+    | Configure
+    | InjectFault
+    | ClearFaults
+    | Shutdown
+)
+
+
+# --- events -----------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class MoveStarted:
+    move_id: str
+    start_m: float
+    start_seq: int
+    stage_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class MoveEnded:
+    move_id: str
+    status: str  # settled, superseded, stopped, failed
+    reason: str | None
+    end_seq: int
+    stage_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class Answer:
+    """The servo's answer to a command that waits for one."""
+
+    cmd_id: int
+    ok: bool
+    reason: str | None = None
+    mode: Mode = Mode.IDLE
+
+
+@dataclass(frozen=True, slots=True)
+class Faulted:
+    reason: str
+    stage_s: float
+
+
+Event = MoveStarted | MoveEnded | Answer | Faulted

@@ -1,10 +1,5 @@
-"""The recorder: every motion at 1 kHz into the data directory, and the metrics of finished moves.
-
-Runs in its own thread, a few times a second: it copies new samples out of the telemetry ring and
-appends them to the open run's CSV, flushed each pass, so a crash loses well under a second. A run
-starts when the stage starts moving and ends one second after it is back at rest (holding, idle,
-fault or e-stop). Each run has a meta.json; a run whose meta has no end time was interrupted.
-"""
+"""The recorder: every motion of every axis at 1 kHz into the data directory, and the metrics
+of finished moves."""
 
 from __future__ import annotations
 
@@ -18,24 +13,13 @@ from typing import Any
 
 import numpy as np
 
-from backend.runtime.loop import MoveRecord
-from backend.runtime.telemetry import MODE_INDEX, MODES, TelemetryRing
-from backend.scenario.metrics import move_metrics
+from backend.records import TELEMETRY, TELEMETRY_NAMES, Mode
+from backend.runtime.axis import MoveRecord
+from backend.runtime.metrics import move_metrics
+from backend.runtime.telemetry import TelemetryRing
 
-COLUMNS = (
-    "seq",
-    "t_s",
-    "target_um",
-    "position_um",
-    "true_position_um",
-    "vcm_voltage_v",
-    "pzt_voltage_v",
-    "coil_current_a",
-    "mode",
-    "u_eq_v",
-    "delta_u_v",
-)
-ACTIVE = {MODE_INDEX[m] for m in ("rough", "precision", "jogging", "stopping")}
+COLUMNS = ("seq", *TELEMETRY_NAMES)
+ACTIVE = {m.code for m in Mode if m.moving}
 TAIL_SAMPLES = 1000
 PERIOD_S = 0.2
 
@@ -46,34 +30,141 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
-class Recorder:
-    def __init__(self, ring: TelemetryRing, data_dir: Path, tolerance_m: float = 10e-9) -> None:
+class _Stream:
+    """One axis's telemetry into runs: a run starts when the axis starts moving and ends one
+    second after it is back at rest (holding, idle, fault or e-stop)."""
+
+    def __init__(self, recorder: Recorder, axis: str, ring: TelemetryRing) -> None:
+        self.recorder = recorder
+        self.axis = axis
         self.ring = ring
+        self.next_seq = ring.next_seq
+        self.run: dict[str, Any] | None = None
+        self.file: Any = None
+        self.rest = 0
+        self.tolerance_m = 10e-9
+
+    def step(self) -> None:
+        first, cols = self.ring.read(self.next_seq)
+        if first > self.next_seq:
+            self.recorder.lost_samples += first - self.next_seq
+        if len(cols["seq"]):
+            self.next_seq = int(cols["seq"][-1]) + 1
+            self._record(cols)
+
+    def _record(self, cols: dict[str, np.ndarray]) -> None:
+        modes = cols["mode"]
+        start = 0
+        n = len(modes)
+        while start < n:
+            if self.run is None:
+                active = np.flatnonzero(np.isin(modes[start:], list(ACTIVE)))
+                if active.size == 0:
+                    return
+                start += int(active[0])
+                self._begin(float(cols["t_s"][start]), int(cols["seq"][start]))
+            # Write until the stage has been at rest for TAIL_SAMPLES.
+            end = start
+            while end < n:
+                if modes[end] in ACTIVE:
+                    self.rest = 0
+                else:
+                    self.rest += 1
+                    if self.rest >= TAIL_SAMPLES:
+                        end += 1
+                        break
+                end += 1
+            self._write(cols, start, end)
+            if self.rest >= TAIL_SAMPLES:
+                self.end()
+            start = end
+
+    def _begin(self, t_s: float, seq: int) -> None:
+        run_id = self.recorder.new_run_id()
+        folder = self.recorder.runs_dir / run_id
+        folder.mkdir(parents=True, exist_ok=True)
+        self.run = {
+            "run_id": run_id,
+            "axis": self.axis,
+            "started_wall": time.time(),
+            "started_stage_s": t_s,
+            "first_seq": seq,
+            "ended_wall": None,
+            "samples": 0,
+        }
+        _write_json(folder / "meta.json", self.run)
+        self.file = (folder / "telemetry.csv").open("a", encoding="utf-8", newline="")
+        self.file.write(",".join(COLUMNS) + "\n")
+        self.rest = 0
+
+    def _write(self, cols: dict[str, np.ndarray], start: int, end: int) -> None:
+        if self.file is None or end <= start:
+            return
+        rows = []
+        for i in range(start, end):
+            fields = [str(int(cols["seq"][i]))]
+            for column in TELEMETRY:
+                if column.name == "mode":
+                    fields.append(Mode.from_code(int(cols["mode"][i])).value)
+                else:
+                    fields.append(f"{cols[column.name][i]:.{column.decimals}f}")
+            rows.append(",".join(fields) + "\n")
+        self.file.write("".join(rows))
+        self.file.flush()
+        assert self.run is not None
+        self.run["samples"] += end - start
+
+    def end(self) -> None:
+        if self.run is None:
+            return
+        if self.file is not None:
+            self.file.close()
+            self.file = None
+        self.run["ended_wall"] = time.time()
+        _write_json(self.recorder.runs_dir / self.run["run_id"] / "meta.json", self.run)
+        self.run = None
+
+
+class Recorder:
+    """Every motion of every axis at 1 kHz into the data directory, and the metrics of finished
+    moves. Runs in its own thread, a few times a second: it copies new samples out of each
+    axis's ring and appends them to that axis's open run, flushed each pass, so a crash loses
+    well under a second. Each run has a meta.json; one without an end time was interrupted."""
+
+    def __init__(self, data_dir: Path) -> None:
         self.runs_dir = data_dir / "runs"
         self.runs_dir.mkdir(parents=True, exist_ok=True)
-        self._tolerance_m = tolerance_m
-        self._next_seq = ring.next_seq
-        self._run: dict[str, Any] | None = None
-        self._file: Any = None
-        self._rest = 0
+        self._streams: dict[str, _Stream] = {}
         self._finished: queue.SimpleQueue[MoveRecord] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="recorder", daemon=True)
         self._counter = 0
         self.lost_samples = 0
 
+    def add_axis(self, axis: str, ring: TelemetryRing) -> None:
+        self._streams[axis] = _Stream(self, axis, ring)
+
+    def set_tolerance(self, axis: str, tolerance_m: float) -> None:
+        self._streams[axis].tolerance_m = tolerance_m
+
+    def new_run_id(self) -> str:
+        self._counter += 1
+        return time.strftime("%Y%m%d-%H%M%S") + f"-{self._counter:03d}"
+
     def start(self) -> None:
         self._thread.start()
 
     def close(self) -> None:
-        """Write what is left and close the open run."""
+        """Write what is left and close the open runs."""
         self._stop.set()
-        self._thread.join(5.0)
+        if self._thread.is_alive():
+            self._thread.join(5.0)
         self._pass()
-        self._end_run()
+        for stream in self._streams.values():
+            stream.end()
 
     def move_finished(self, move: MoveRecord) -> None:
-        """Called from the control loop; the metrics are computed here, off the loop."""
+        """Called from an axis's event pump; the metrics are computed here, off that thread."""
         self._finished.put(move)
 
     def _loop(self) -> None:
@@ -81,95 +172,20 @@ class Recorder:
             self._pass()
 
     def _pass(self) -> None:
-        first, cols = self.ring.read(self._next_seq)
-        if first > self._next_seq:
-            self.lost_samples += first - self._next_seq
-        n = len(cols["seq"])
-        if n:
-            self._next_seq = int(cols["seq"][-1]) + 1
-            self._record(cols)
+        for stream in self._streams.values():
+            stream.step()
         while True:
             try:
                 self._metrics(self._finished.get_nowait())
             except queue.Empty:
                 break
 
-    def _record(self, cols: dict[str, np.ndarray]) -> None:
-        modes = cols["mode"]
-        start = 0
-        n = len(modes)
-        while start < n:
-            if self._run is None:
-                active = np.flatnonzero(np.isin(modes[start:], list(ACTIVE)))
-                if active.size == 0:
-                    return
-                start += int(active[0])
-                self._begin_run(float(cols["t_s"][start]), int(cols["seq"][start]))
-            # Write until the stage has been at rest for TAIL_SAMPLES.
-            end = start
-            while end < n:
-                if modes[end] in ACTIVE:
-                    self._rest = 0
-                else:
-                    self._rest += 1
-                    if self._rest >= TAIL_SAMPLES:
-                        end += 1
-                        break
-                end += 1
-            self._write(cols, start, end)
-            if self._rest >= TAIL_SAMPLES:
-                self._end_run()
-            start = end
-
-    def _begin_run(self, t_s: float, seq: int) -> None:
-        self._counter += 1
-        run_id = time.strftime("%Y%m%d-%H%M%S") + f"-{self._counter:03d}"
-        folder = self.runs_dir / run_id
-        folder.mkdir(parents=True, exist_ok=True)
-        self._run = {
-            "run_id": run_id,
-            "started_wall": time.time(),
-            "started_stage_s": t_s,
-            "first_seq": seq,
-            "ended_wall": None,
-            "samples": 0,
-        }
-        _write_json(folder / "meta.json", self._run)
-        self._file = (folder / "telemetry.csv").open("a", encoding="utf-8", newline="")
-        self._file.write(",".join(COLUMNS) + "\n")
-        self._rest = 0
-
-    def _write(self, cols: dict[str, np.ndarray], start: int, end: int) -> None:
-        if self._file is None or end <= start:
-            return
-        rows = []
-        for i in range(start, end):
-            rows.append(
-                f"{int(cols['seq'][i])},{cols['t_s'][i]:.6f},{cols['target_um'][i]:.5f},"
-                f"{cols['position_um'][i]:.5f},{cols['true_position_um'][i]:.6f},"
-                f"{cols['vcm_voltage_v'][i]:.5f},{cols['pzt_voltage_v'][i]:.3f},"
-                f"{cols['coil_current_a'][i]:.4f},{MODES[int(cols['mode'][i])]},"
-                f"{cols['u_eq_v'][i]:.5f},{cols['delta_u_v'][i]:.5f}\n"
-            )
-        self._file.write("".join(rows))
-        self._file.flush()
-        assert self._run is not None
-        self._run["samples"] += end - start
-
-    def _end_run(self) -> None:
-        if self._run is None:
-            return
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-        self._run["ended_wall"] = time.time()
-        _write_json(self.runs_dir / self._run["run_id"] / "meta.json", self._run)
-        self._run = None
-
     def _metrics(self, move: MoveRecord) -> None:
-        if move.start_seq < 0 or move.end_seq <= move.start_seq:
+        stream = self._streams.get(move.axis)
+        if stream is None or move.start_seq < 0 or move.end_seq <= move.start_seq:
             return
-        first, cols = self.ring.read(move.start_seq, move.end_seq - move.start_seq)
+        tolerance = stream.tolerance_m
+        first, cols = stream.ring.read(move.start_seq, move.end_seq - move.start_seq)
         if len(cols["t_s"]) < 2 or first != move.start_seq:
             move.metrics = None
             return
@@ -184,14 +200,14 @@ class Recorder:
             cols["position_um"] * 1e-6,
             true,
             pulses,
-            self._tolerance_m,
+            tolerance,
         )
         d = m.as_dict()
         # A finished move's window ends when it is declared finished, so the 200 ms tail rule
         # of a scenario window does not apply; settle_s is the start of the final in-band run.
         if d["settle_s"] is None and move.status == "settled":
             err = np.abs(move.target_m - cols["position_um"] * 1e-6)
-            bad = np.flatnonzero(err > self._tolerance_m * (1 + 1e-6))
+            bad = np.flatnonzero(err > tolerance * (1 + 1e-6))
             idx = 0 if bad.size == 0 else int(bad[-1]) + 1
             if idx < len(err):
                 d["settle_s"] = float(cols["t_s"][idx] - cols["t_s"][0])

@@ -1,29 +1,33 @@
-"""The console as a service: one object that owns the stage, the loop, the recorder, the audit
-log and the control lease. The API validates requests and calls it; it only checks state and
-queues commands, so no request waits for the control loop.
+"""The console as a service: its axes (each with its loop process), the recorder, the audit log
+and the control lease. The API validates requests and calls it; it checks limits and state and
+hands commands to the axes, so no request waits for a control loop (except a reset or a
+configuration, which need the loop's answer).
 """
 
 from __future__ import annotations
 
+import json
 import math
 import threading
 import time
-import uuid
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from backend.control.tunings import CONTROLLER_NAMES
-from backend.hardware.stage import Stage
-from backend.runtime import commands as cmd
 from backend.runtime.audit import AuditLog
-from backend.runtime.loop import ControlLoop, LoopConfig, MoveRecord
+from backend.runtime.axis import Axis, MoveRecord, NoAnswer
+from backend.runtime.commands import ServoConfig
 from backend.runtime.recorder import Recorder, list_runs
-from backend.runtime.telemetry import TelemetryRing
+from backend.runtime.servo import um
+from backend.runtime.worker import Ready, StageSpec
 
 SOFT_MARGIN_M = 5e-6
 MAX_JOG_SPEED_M_S = 5e-3
 LEASE_IDLE_S = 300.0
+__all__ = ["AxisSpec", "ConsoleService", "InvalidInput", "NoAnswer", "Refused"]
 
 
 class InvalidInput(ValueError):  # noqa: N818 - an HTTP 422, named as users see it
@@ -38,6 +42,16 @@ class Refused(RuntimeError):  # noqa: N818 - an HTTP 409
     """A command refused by state (fault, e-stop, another client holds control)."""
 
 
+@dataclass(frozen=True, slots=True)
+class AxisSpec:
+    """What the console needs to bring up one axis."""
+
+    name: str
+    stage: StageSpec
+    sensor_range_m: tuple[float, float]
+    config: ServoConfig | None = None  # None: the soft limits 5 um inside the sensor's range
+
+
 @dataclass(slots=True)
 class Lease:
     holder: str | None = None
@@ -46,31 +60,66 @@ class Lease:
 
 
 class ConsoleService:
-    def __init__(self, stage: Stage, data_dir: Path, sensor_range_m: tuple[float, float]) -> None:
-        self.stage = stage
+    def __init__(self, axes: list[AxisSpec], data_dir: Path, rt_priority: int | None = 50) -> None:
         self.data_dir = data_dir
-        self.sensor_min_m, self.sensor_max_m = sensor_range_m
-        self.ring = TelemetryRing()
         self.audit = AuditLog(data_dir / "audit.jsonl")
-        self.recorder = Recorder(self.ring, data_dir)
-        config = LoopConfig(self.sensor_min_m + SOFT_MARGIN_M, self.sensor_max_m - SOFT_MARGIN_M)
-        self.loop = ControlLoop(stage, config, self.ring, self.recorder.move_finished)
+        self.axes: dict[str, Axis] = {}
+        first = axes[0]
+        self.recorder = Recorder(data_dir)
+        for spec in axes:
+            lo, hi = spec.sensor_range_m
+            config = spec.config or ServoConfig(lo + SOFT_MARGIN_M, hi - SOFT_MARGIN_M)
+            self.axes[spec.name] = Axis(
+                spec.name,
+                spec.stage,
+                config,
+                spec.sensor_range_m,
+                rt_priority,
+                self.recorder.move_finished,
+                self._write_replay,
+            )
+        self.first = self.axes[first.name]
         self.lease = Lease()
         self._lock = threading.Lock()
         self.started_wall = time.time()
+        self.ready: dict[str, Ready] = {}
 
     def start(self) -> None:
+        started: list[Axis] = []
+        try:
+            for axis in self.axes.values():
+                self.ready[axis.name] = axis.start()
+                started.append(axis)
+                self.recorder.add_axis(axis.name, axis.ring)
+        except BaseException:
+            for axis in started:
+                axis.close()
+            raise
         self.recorder.start()
-        self.loop.start()
-        self.audit.record("server", "start", "ok", stage=self.stage.name)
+        self.audit.record("server", "start", "ok", axes=list(self.axes))
 
     def close(self) -> None:
-        """Drives to zero, the loop stopped, the recorder and the audit log closed."""
-        self.loop.stop()
+        """Drives to zero, the loops stopped, the recorder and the audit log closed."""
+        for axis in self.axes.values():
+            axis.close()
         self.recorder.close()
         self.audit.record("server", "stop", "ok")
         self.audit.close()
-        self.stage.close()
+
+    def axis(self, name: str | None = None) -> Axis:
+        if name is None:
+            return self.first
+        axis = self.axes.get(name)
+        if axis is None:
+            raise KeyError(name)
+        return axis
+
+    def _write_replay(self, axis: str, replay: dict[str, Any]) -> None:
+        folder = self.data_dir / "replays"
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"{time.strftime('%Y%m%d-%H%M%S')}-{axis}-simulator-stall.json"
+        path.write_text(json.dumps(replay, indent=1), encoding="utf-8")
+        self.audit.record("server", "simulator stall", "replay written", axis=axis, path=str(path))
 
     # --- lease -------------------------------------------------------------------------------
     def _check_lease(self, client: str) -> None:
@@ -120,131 +169,231 @@ class ConsoleService:
         }
 
     # --- commands ----------------------------------------------------------------------------
-    def _check_limits(self, field: str, target_m: float) -> None:
-        cfg = self.loop.config
-        if not (math.isfinite(target_m) and cfg.soft_min_m <= target_m <= cfg.soft_max_m):
+    @staticmethod
+    def _check_limits(axis: Axis, field: str, target_m: float) -> None:
+        cfg = axis.config
+        if not cfg.within(target_m):
             raise InvalidInput(
                 field,
-                f"{field}: the target {target_m * 1e6:.4f} um is outside "
-                f"the soft limits {cfg.soft_min_m * 1e6:g} to "
-                f"{cfg.soft_max_m * 1e6:g} um",
+                f"{field}: the target {target_m * 1e6:.4f} um is outside the soft limits "
+                f"{um(cfg.soft_min_m):g} to {um(cfg.soft_max_m):g} um",
             )
 
-    def _check_state(self, client: str, command: str) -> None:
-        mode = self.loop.snapshot.mode
-        if mode in ("fault", "estop"):
-            reason = self.loop.snapshot.fault or mode
-            self.audit.record(client, command, f"refused: {mode}")
-            raise Refused(f"the stage is in {mode} ({reason}); POST /api/v1/reset first")
+    def _check_state(self, axis: Axis, client: str, command: str) -> None:
+        state = axis.state()
+        if state.mode.latched:
+            reason = state.fault or state.mode
+            self.audit.record(client, command, f"refused: {state.mode}", axis=axis.name)
+            raise Refused(
+                f"axis {axis.name} is in {state.mode} ({reason}); POST /api/v1/reset first"
+            )
 
     def move(
-        self, client: str, target_um: float | None, by_um: float | None, field: str = "target_um"
+        self,
+        client: str,
+        target_um: float | None,
+        by_um: float | None,
+        field: str = "target_um",
+        axis_name: str | None = None,
     ) -> MoveRecord:
-        received = time.perf_counter()
-        snap = self.loop.snapshot
+        axis = self.axis(axis_name)
         if target_um is not None:
             target_m = target_um * 1e-6
         else:
             assert by_um is not None
-            base = snap.target_um if math.isfinite(snap.target_um) else snap.position_um
-            if not math.isfinite(base):
+            state = axis.state()
+            base_m = state.target_m if math.isfinite(state.target_m) else state.position_m
+            if not math.isfinite(base_m):
                 raise Refused("no position reading to move relative to")
-            target_m = (base + by_um) * 1e-6
+            target_m = um(base_m) * 1e-6 + by_um * 1e-6
             field = "by_um" if field == "target_um" else field
-        self._check_limits(field, target_m)
-        self._check_state(client, "move")
+        self._check_limits(axis, field, target_m)
+        self._check_state(axis, client, "move")
         self._check_lease(client)
-        record = MoveRecord(uuid.uuid4().hex[:12], target_m, client, received)
-        self.loop.register_move(record)
-        self.loop.submit(cmd.Move(record.move_id, target_m, client))
+        record = axis.move(target_m, client)
         self.audit.record(
-            client, "move", "accepted", move_id=record.move_id, target_um=target_m * 1e6
+            client,
+            "move",
+            "accepted",
+            axis=axis.name,
+            move_id=record.move_id,
+            target_um=um(target_m),
         )
         return record
 
-    def jog_velocity(self, client: str, velocity_um_s: float) -> None:
+    def jog_velocity(self, client: str, velocity_um_s: float, axis_name: str | None = None) -> None:
         if abs(velocity_um_s) > MAX_JOG_SPEED_M_S * 1e6:
             raise InvalidInput(
                 "velocity_um_s", f"velocity_um_s must be within +/-{MAX_JOG_SPEED_M_S * 1e6:g} um/s"
             )
-        self._check_state(client, "jog")
+        axis = self.axis(axis_name)
+        self._check_state(axis, client, "jog")
         self._check_lease(client)
-        self.loop.submit(cmd.JogVelocity(velocity_um_s * 1e-6, client))
+        axis.jog(velocity_um_s * 1e-6)
 
-    def jog_stop(self, client: str) -> None:
-        self.loop.submit(cmd.JogStop(client))
+    def jog_stop(self, client: str, axis_name: str | None = None) -> None:
+        self.axis(axis_name).jog_stop()
         self.audit.record(client, "jog stop", "accepted")
 
-    def stop(self, client: str) -> None:
-        # Stop and e-stop are safety commands: any client may send them, lease or not.
-        self.loop.submit(cmd.Stop(client))
-        self.audit.record(client, "stop", "accepted")
+    def stop(self, client: str, axis_name: str | None = None) -> None:
+        """Halt and hold. A safety command: any client, lease or not; every axis unless one
+        is named."""
+        axes = self.axes.values() if axis_name is None else [self.axis(axis_name)]
+        for axis in axes:
+            axis.stop()
+        self.audit.record(client, "stop", "accepted", axis=axis_name or "all")
 
     def estop(self, client: str) -> None:
-        self.loop.submit(cmd.Estop(client))
+        """Both drives of every axis to zero, latched. Any client, lease or not."""
+        for axis in self.axes.values():
+            axis.estop()
         self.audit.record(client, "estop", "accepted")
 
-    def reset(self, client: str) -> None:
+    def reset(self, client: str, axis_name: str | None = None) -> dict[str, Any]:
+        """Clear a fault or an e-stop: 409 with the reason when the stage still reports it."""
         self._check_lease(client)
-        self.loop.submit(cmd.Reset(client))
-        self.audit.record(client, "reset", "accepted")
+        axes = self.axes.values() if axis_name is None else [self.axis(axis_name)]
+        results = {}
+        for axis in axes:
+            answer = axis.reset()
+            results[axis.name] = answer
+            if not answer.ok:
+                self.audit.record(client, "reset", f"refused: {answer.reason}", axis=axis.name)
+                raise Refused(f"axis {axis.name}: {answer.reason}")
+        self.audit.record(client, "reset", "ok", axis=axis_name or "all")
+        return {"status": str(results[self.first.name].mode if axis_name is None else answer.mode)}
 
-    def inject_fault(self, client: str, fault: str) -> None:
-        self.loop.submit(cmd.InjectFault(fault, client))
+    def inject_fault(self, client: str, fault: str, axis_name: str | None = None) -> None:
+        self.axis(axis_name).inject(fault)
         self.audit.record(client, "inject fault", "accepted", fault=fault)
 
-    def update_config(self, client: str, changes: dict[str, Any]) -> dict[str, Any]:
-        cfg = self.loop.config
-        lo = changes.get("soft_min_um", cfg.soft_min_m * 1e6) * 1e-6
-        hi = changes.get("soft_max_um", cfg.soft_max_m * 1e6) * 1e-6
-        if lo < self.sensor_min_m:
+    def clear_faults(self, client: str, axis_name: str | None = None) -> None:
+        self.axis(axis_name).clear_faults()
+        self.audit.record(client, "clear faults", "ok")
+
+    def update_config(
+        self, client: str, changes: dict[str, Any], axis_name: str | None = None
+    ) -> dict[str, Any]:
+        axis = self.axis(axis_name)
+        cfg = axis.config
+        lo = changes.get("soft_min_um", um(cfg.soft_min_m)) * 1e-6
+        hi = changes.get("soft_max_um", um(cfg.soft_max_m)) * 1e-6
+        if lo < axis.sensor_min_m:
             raise InvalidInput(
-                "soft_min_um", f"soft_min_um must be >= the sensor's {self.sensor_min_m * 1e6:g} um"
+                "soft_min_um",
+                f"soft_min_um must be >= the sensor's {um(axis.sensor_min_m):g} um",
             )
-        if hi > self.sensor_max_m:
+        if hi > axis.sensor_max_m:
             raise InvalidInput(
-                "soft_max_um", f"soft_max_um must be <= the sensor's {self.sensor_max_m * 1e6:g} um"
+                "soft_max_um",
+                f"soft_max_um must be <= the sensor's {um(axis.sensor_max_m):g} um",
             )
         if hi <= lo:
             raise InvalidInput("soft_max_um", "soft_max_um must be greater than soft_min_um")
-        if "controller" in changes and changes["controller"] not in CONTROLLER_NAMES[:2]:
-            raise InvalidInput("controller", "controller must be hybrid or paper")
+        if "controller" in changes and changes["controller"] not in CONTROLLER_NAMES:
+            raise InvalidInput(
+                "controller", f"controller must be one of {', '.join(CONTROLLER_NAMES)}"
+            )
         self._check_lease(client)
-        new: dict[str, Any] = {"soft_min_m": lo, "soft_max_m": hi}
+        new = replace(cfg, soft_min_m=lo, soft_max_m=hi)
         if "tolerance_nm" in changes:
-            new["tolerance_m"] = changes["tolerance_nm"] * 1e-9
+            new = replace(new, tolerance_m=changes["tolerance_nm"] * 1e-9)
         if "move_timeout_s" in changes:
-            new["move_timeout_s"] = changes["move_timeout_s"]
+            new = replace(new, move_timeout_s=changes["move_timeout_s"])
         if "following_error_um" in changes:
-            new["following_error_m"] = changes["following_error_um"] * 1e-6
-        if "controller" in changes and changes["controller"] != cfg.controller:
-            if self.loop.snapshot.mode not in ("idle", "holding", "fault", "estop"):
-                raise Refused("the controller can change only while the stage is at rest")
-            new["controller"] = changes["controller"]
-        self.loop.update_config(**new)
-        if "controller" in new:
-            self.loop.submit(cmd.SetController(new["controller"], client))
-        self.audit.record(client, "config", "ok", changes=changes)
-        return self.config()
+            new = replace(new, following_error_m=changes["following_error_um"] * 1e-6)
+        if "controller" in changes:
+            new = replace(new, controller=changes["controller"])
+        answer = axis.configure(new)
+        if not answer.ok:
+            self.audit.record(client, "config", f"refused: {answer.reason}", changes=changes)
+            raise Refused(str(answer.reason))
+        self.recorder.set_tolerance(axis.name, new.tolerance_m)
+        self.audit.record(client, "config", "ok", axis=axis.name, changes=changes)
+        return self.config(axis.name)
 
-    def config(self) -> dict[str, Any]:
-        c = self.loop.config
+    def config(self, axis_name: str | None = None) -> dict[str, Any]:
+        axis = self.axis(axis_name)
+        c = axis.config
         return {
-            "soft_min_um": c.soft_min_m * 1e6,
-            "soft_max_um": c.soft_max_m * 1e6,
-            "tolerance_nm": c.tolerance_m * 1e9,
+            "soft_min_um": um(c.soft_min_m),
+            "soft_max_um": um(c.soft_max_m),
+            "tolerance_nm": round(c.tolerance_m * 1e9, 6),
             "move_timeout_s": c.move_timeout_s,
-            "following_error_um": c.following_error_m * 1e6,
+            "following_error_um": um(c.following_error_m),
             "controller": c.controller,
-            "sensor_min_um": self.sensor_min_m * 1e6,
-            "sensor_max_um": self.sensor_max_m * 1e6,
+            "sensor_min_um": um(axis.sensor_min_m),
+            "sensor_max_um": um(axis.sensor_max_m),
         }
 
-    def state(self) -> dict[str, Any]:
-        s = asdict(self.loop.snapshot)
+    def state(self, axis_name: str | None = None) -> dict[str, Any]:
+        """The latest state of an axis, every number finite or null."""
+        s = self.axis(axis_name).state()
+        error_m = s.target_m - s.position_m
+        out = {
+            "mode": str(s.mode),
+            "position_um": um(s.position_m),
+            "target_um": um(s.target_m),
+            "error_nm": round(error_m * 1e9, 3) + 0.0,  # never -0
+            "in_position": s.in_position,
+            "vcm_voltage_v": s.vcm_voltage_v,
+            "pzt_voltage_v": s.pzt_voltage_v,
+            "coil_current_a": s.current_a,
+            "fault": s.fault,
+            "time_s": s.time_s,
+            "pulses": s.pulses,
+            "seq": s.seq,
+            "lag_ms": s.lag_s * 1e3,
+            "overruns": s.overruns,
+        }
         return {
-            k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in s.items()
+            k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in out.items()
+        }
+
+    def diagnostics(self, axis_name: str | None = None) -> dict[str, Any]:
+        axis = self.axis(axis_name)
+        s = axis.state()
+        lags = axis.shared.lags()
+        median = p99 = p999 = worst = 0.0
+        if lags.size:
+            qs = np.percentile(lags, [50, 99, 99.9, 100]) * 1e3
+            median, p99, p999, worst = (float(v) for v in qs)
+        ready = axis.ready
+        return {
+            "axis": axis.name,
+            "ticks": s.ticks,
+            "exchanges": s.iterations,
+            "overruns": s.overruns,
+            "lag_median_ms": median,
+            "lag_p99_ms": p99,
+            "lag_p999_ms": p999,
+            "lag_max_ms": worst,
+            "lag_window_ticks": int(lags.size),
+            "late_exchanges": s.late_exchanges,
+            "max_readings_per_exchange": s.max_batch,
+            "pulses_dropped": s.pulses_dropped,
+            "horizon_ticks": s.horizon_ticks,
+            "recorder_lost_samples": self.recorder.lost_samples,
+            "loop_alive": axis.loop.alive,
+            "loop_pid": axis.loop.pid,
+            "loop_restarts": axis.loop.restarts,
+            "loop_lost": axis.loop.lost,
+            "realtime": ready.realtime if ready is not None else None,
+            "realtime_text": ready.realtime_text if ready is not None else None,
+            "stage": ready.stage_url if ready is not None else None,
+            "board_realtime": ready.board_realtime if ready is not None else None,
+            "link": axis.link,
         }
 
     def runs(self) -> list[dict[str, Any]]:
         return list_runs(self.data_dir)
+
+    def move_record(self, move_id: str, axis_name: str | None = None) -> MoveRecord | None:
+        if axis_name is not None:
+            return self.axis(axis_name).moves.get(move_id)
+        for axis in self.axes.values():
+            record = axis.moves.get(move_id)
+            if record is not None:
+                return record
+        return None

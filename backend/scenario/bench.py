@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from backend.scenario.metrics import MoveMetrics
+from backend.runtime.metrics import MoveMetrics
 from backend.scenario.runner import paper_targets, random_targets, run_moves, warm_up
 from sim import StageParams
 

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from backend.scenario.runner import MODES, TELEMETRY_COLUMNS, RunResult
+from backend.records import TELEMETRY, TELEMETRY_NAMES, Mode
+from backend.scenario.runner import RunResult
 
 
 def write_telemetry_csv(result: RunResult, path: Path) -> None:
@@ -15,20 +16,14 @@ def write_telemetry_csv(result: RunResult, path: Path) -> None:
     n = len(cols["t_s"])
     with path.open("w", newline="", encoding="utf-8") as f:
         w = csv.writer(f)
-        w.writerow(TELEMETRY_COLUMNS)
+        w.writerow(TELEMETRY_NAMES)
         for k in range(n):
             w.writerow(
                 [
-                    f"{cols['t_s'][k]:.6f}",
-                    f"{cols['target_um'][k]:.6f}",
-                    f"{cols['position_um'][k]:.5f}",
-                    f"{cols['true_position_um'][k]:.6f}",
-                    f"{cols['vcm_voltage_v'][k]:.5f}",
-                    f"{cols['pzt_voltage_v'][k]:.4f}",
-                    f"{cols['coil_current_a'][k]:.4f}",
-                    MODES[cols["mode"][k]],
-                    f"{cols['u_eq_v'][k]:.5f}",
-                    f"{cols['delta_u_v'][k]:.5f}",
+                    Mode.from_code(int(cols["mode"][k])).value
+                    if c.name == "mode"
+                    else f"{cols[c.name][k]:.{c.decimals}f}"
+                    for c in TELEMETRY
                 ]
             )
 

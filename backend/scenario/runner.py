@@ -1,80 +1,38 @@
 """Run moves on the simulated stage in simulated time, as fast as the machine allows.
 
-Each 1 ms tick: read the stage (quantized sensor, measured current), let the controller compute,
-apply its commands, record one telemetry sample, advance the physics by 1 ms.
+The axis's own servo runs here in lockstep: each 1 ms tick the stage is read (quantized sensor,
+measured current), the servo supervises, the controller computes, the commands go to the stage,
+one telemetry sample is written and the physics advances 1 ms. It is the code the console runs
+live on a clock, so what `bench control` measures is what a user gets.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
-from typing import Any, Protocol
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from backend.control.model import NominalModel
-from backend.control.pid import PidController
-from backend.control.switching import SwitchingController
-from backend.control.tunings import CONTROLLER_NAMES, SWITCHING_TUNINGS
-from backend.scenario.metrics import MoveMetrics, move_metrics
-from sim import SimStage, StageParams
+from backend.hardware.sim_stage import SimulatedStage, load_plant
+from backend.hardware.stage import TICK_S
+from backend.runtime import commands as cmd
+from backend.runtime.metrics import MoveMetrics, move_metrics
+from backend.runtime.servo import Servo
+from backend.runtime.telemetry import TelemetryRing
 
-TICK_S = 1e-3
-MODES = ("idle", "rough", "precision", "holding")
-TELEMETRY_COLUMNS = (
-    "t_s",
-    "target_um",
-    "position_um",
-    "true_position_um",
-    "vcm_voltage_v",
-    "pzt_voltage_v",
-    "coil_current_a",
-    "mode",
-    "u_eq_v",
-    "delta_u_v",
-)
-
-
-class Controller(Protocol):
-    mode: str
-    target_m: float
-    vcm_voltage_v: float
-    pulse_amplitude_v: float
-    pulse_width_s: float
-
-    @property
-    def pulses(self) -> int: ...
-    @property
-    def u_eq_v(self) -> float: ...
-    @property
-    def delta_u_v(self) -> float: ...
-    def reset(self, position_m: float) -> None: ...
-    def set_target(self, target_m: float, position_m: float, current_a: float) -> None: ...
-    def tick(self, position_m: float, current_a: float) -> None: ...
-
-
-def make_controller(name: str, model: NominalModel | None = None) -> Controller:
-    """A fresh controller by tuning name: hybrid, paper or pid."""
-    if name == "pid":
-        return PidController(model)
-    if name in SWITCHING_TUNINGS:
-        return SwitchingController(SWITCHING_TUNINGS[name], model)
-    raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLER_NAMES)}")
+SOFT_MARGIN_M = 5e-6  # soft limits: the sensor range less 5 um at each end
 
 
 @dataclass
 class Telemetry:
-    """1 kHz samples of a run, one array per column."""
+    """1 kHz samples of a run, one array per column (backend.records.TELEMETRY)."""
 
     columns: dict[str, NDArray[Any]] = field(default_factory=dict)
-
-    @classmethod
-    def allocate(cls, n: int) -> Telemetry:
-        cols: dict[str, NDArray[Any]] = {c: np.zeros(n) for c in TELEMETRY_COLUMNS if c != "mode"}
-        cols["mode"] = np.zeros(n, dtype=np.int8)
-        return cls(cols)
 
 
 @dataclass
@@ -84,6 +42,7 @@ class RunResult:
     wall_time_s: float
     moves: list[MoveMetrics]
     telemetry: Telemetry
+    events: list[cmd.Event] = field(default_factory=list)
 
     def as_dict(self, scenario: str) -> dict[str, Any]:
         return {
@@ -95,26 +54,40 @@ class RunResult:
         }
 
 
+def servo_config(params: Any, controller: str, tol_m: float) -> cmd.ServoConfig:
+    """The console's default configuration of an axis on this plant."""
+    return cmd.ServoConfig(
+        params.sensor_min_m + SOFT_MARGIN_M,
+        params.sensor_max_m - SOFT_MARGIN_M,
+        tolerance_m=tol_m,
+        controller=controller,
+    )
+
+
 def run_moves(
     controller_name: str,
     targets_m: Sequence[float],
     window_s: float | Sequence[float],
-    params: StageParams | None = None,
+    params: Any = None,
     seed: int = 0,
     start_m: float = 0.0,
     tol_m: float = 10e-9,
     progress: Callable[[int, int], None] | None = None,
 ) -> RunResult:
     """Consecutive moves from rest at start_m; each target holds for its window."""
-    params = params or StageParams.reference()
+    params = params or load_plant(None)
     windows = [window_s] * len(targets_m) if isinstance(window_s, (int, float)) else list(window_s)
     ticks_per = [round(w / TICK_S) for w in windows]
-    stage = SimStage(params, seed=seed, initial_position_m=start_m)
-    ctrl = make_controller(controller_name)
-    ctrl.reset(stage.read().position_m)
-    tel = Telemetry.allocate(sum(ticks_per))
-    c = tel.columns
-    mode_index = {m: i for i, m in enumerate(MODES)}
+    total = sum(ticks_per)
+    stage = SimulatedStage(params, seed=seed, initial_position_m=start_m)
+    ring = TelemetryRing(capacity=total + 1)
+    events: list[cmd.Event] = []
+    # No operator watches a scenario: a move may take its whole window, however long.
+    config = replace(servo_config(params, controller_name, tol_m), move_timeout_s=math.inf)
+    servo = Servo(stage, config, NominalModel.reference(), ring, events.append)
+    readings = stage.readings
+    stage.collect()
+    servo.observe(readings[0])
     moves: list[MoveMetrics] = []
     k = 0
     wall0 = time.perf_counter()
@@ -122,35 +95,22 @@ def run_moves(
         first = k
         start_pos = stage.true_position_m
         pulses0 = stage.pulses_fired
-        reading = stage.read()
-        ctrl.set_target(target, reading.position_m, reading.coil_current_a)
+        if servo.mode.latched:  # as an operator would: reset, then the next move
+            servo.command(cmd.Reset(j))
+        servo.command(cmd.Move(f"move-{j}", target))
         for _ in range(n):
-            if _ > 0:
-                reading = stage.read()
-            ctrl.tick(reading.position_m, reading.coil_current_a)
-            stage.set_vcm_voltage(ctrl.vcm_voltage_v)
-            if ctrl.pulse_amplitude_v > 0.0 and not stage.pulse_active:
-                stage.fire_pzt_pulse(ctrl.pulse_amplitude_v, ctrl.pulse_width_s)
-            c["t_s"][k] = reading.time_s
-            c["target_um"][k] = target * 1e6
-            c["position_um"][k] = reading.position_m * 1e6
-            c["true_position_um"][k] = stage.true_position_m * 1e6
-            c["vcm_voltage_v"][k] = stage.vcm_voltage_v
-            c["pzt_voltage_v"][k] = stage.pzt_voltage_v
-            c["coil_current_a"][k] = reading.coil_current_a
-            c["mode"][k] = mode_index.get(ctrl.mode, 0)
-            c["u_eq_v"][k] = ctrl.u_eq_v
-            c["delta_u_v"][k] = ctrl.delta_u_v
-            stage.advance(TICK_S)
-            k += 1
-        sl = slice(first, k)
+            servo.tick(readings[0])
+            stage.advance()
+            stage.collect()
+        k += n
+        _, c = ring.read(first, n)
         moves.append(
             move_metrics(
-                c["t_s"][sl],
+                c["t_s"],
                 target,
                 start_pos,
-                c["position_um"][sl] * 1e-6,
-                c["true_position_um"][sl] * 1e-6,
+                c["position_um"] * 1e-6,
+                c["true_position_um"] * 1e-6,
                 stage.pulses_fired - pulses0,
                 tol_m,
             )
@@ -158,14 +118,14 @@ def run_moves(
         if progress:
             progress(j + 1, len(targets_m))
     wall = time.perf_counter() - wall0
-    return RunResult(controller_name, k * TICK_S, wall, moves, tel)
+    _, columns = ring.read(0, total)
+    columns.pop("seq")
+    return RunResult(controller_name, k * TICK_S, wall, moves, Telemetry(columns), events)
 
 
-def warm_up(params: StageParams | None = None) -> None:
+def warm_up(params: Any = None) -> None:
     """Load (or compile) the integrator before anything is timed."""
-    stage = SimStage(params or StageParams.reference())
-    stage.fire_pzt_pulse(10.0, 1e-3)
-    stage.advance(2e-3)
+    run_moves("hybrid", [1e-6], 0.01, params=params)
 
 
 def paper_targets() -> tuple[list[float], list[float]]:

@@ -16,7 +16,7 @@ import threading
 
 import viser
 
-from backend.runtime.loop import ControlLoop
+from backend.runtime.axis import Axis
 
 MAGNIFICATION = 100.0  # scene mm per stage mm
 FRAME_S = 1.0 / 15.0
@@ -35,8 +35,8 @@ M = 1e-3  # scene units are metres; dimensions below in mm
 
 
 class StageScene:
-    def __init__(self, loop: ControlLoop, host: str = "127.0.0.1", port: int = 0) -> None:
-        self.loop = loop
+    def __init__(self, axis: Axis, host: str = "127.0.0.1", port: int = 0) -> None:
+        self.axis = axis
         # viser prints a banner with its own address whatever `verbose` says; operators must use
         # the console's address (viser is reached through the API's /viser/ proxy), so hide it.
         with contextlib.redirect_stdout(io.StringIO()):
@@ -127,9 +127,9 @@ class StageScene:
         # changes, so a stage at rest costs the browser nothing.
         last_mode, last_x_um, last_target_um = "", math.inf, math.inf
         while not self._stop.wait(FRAME_S):
-            s = self.loop.snapshot
-            x_um = 0.0 if math.isnan(s.position_um) else s.position_um
-            target_um = s.target_um
+            s = self.axis.state()
+            x_um = 0.0 if math.isnan(s.position_m) else s.position_m * 1e6
+            target_um = s.target_m * 1e6
             moved = abs(x_um - last_x_um) >= STEP_UM
             retargeted = not math.isnan(target_um) and abs(target_um - last_target_um) >= STEP_UM
             if not (moved or retargeted or s.mode != last_mode):

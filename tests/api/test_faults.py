@@ -48,8 +48,10 @@ def test_sensor_dropout_faults_the_stage_with_the_drive_at_zero(server: Server) 
         assert refused.status_code == 409
         assert "fault" in refused.json()["detail"] and "sensor" in refused.json()["detail"]
 
-        # While the sensor is still gone, a reset does not bring back control.
-        assert client.post("/reset").status_code == 202
+        # While the sensor is still gone, a reset is refused, saying why, and changes nothing.
+        refused = client.post("/reset")
+        assert refused.status_code == 409, refused.text
+        assert "sensor missing" in refused.json()["detail"]
         wait_for_state(client, _faulted, 1.0, "still faulted")
         # Sensor back, reset: moves work again.
         assert client.delete("/sim/faults").status_code == 200

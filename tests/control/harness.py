@@ -126,7 +126,7 @@ def run_ifc(
     obs = RigidObserver.kinematic(TICK_S, tuning.observer_bandwidth_rad_s)
     reading = stage.read()
     obs.reset(reading.position_m)
-    ifc = ImpactForceController(model, ifc_tuning)
+    ifc = ImpactForceController(model, ifc_tuning, TICK_S)
     ifc.start(target_m, reading.position_m, reading.coil_current_a)
     still = 0
     pulses: list[Pulse] = []

@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from backend.control.tunings import HYBRID
-from backend.scenario.metrics import MoveMetrics
-from backend.scenario.runner import MODES, RunResult, paper_targets, random_targets, run_moves
+from backend.records import Mode
+from backend.runtime.metrics import MoveMetrics
+from backend.scenario.runner import RunResult, paper_targets, random_targets, run_moves
 from sim import StageParams
 
-ROUGH = MODES.index("rough")
-HOLDING = MODES.index("holding")
+ROUGH = Mode.ROUGH.code
+HOLDING = Mode.HOLDING.code
 PAPER_FORWARD_S, PAPER_BACKWARD_S = 1.28, 1.43  # the paper's measured totals
 
 

@@ -1,5 +1,5 @@
-"""The stage emulator as a real subprocess (`piezo-console emulator`), and a console's control
-loop on a DeviceStage connected to it over loopback TCP or the emulator's pty (serial)."""
+"""The stage emulator as a real subprocess (`piezo-console emulator`), and a console's axis
+(its loop process on a DeviceStage) connected to it over loopback TCP or the emulator's pty."""
 
 from __future__ import annotations
 
@@ -10,12 +10,17 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from backend.hardware.device import DeviceStage, transport_for
-from backend.runtime.loop import ControlLoop, LoopConfig
-from backend.runtime.telemetry import MODE_INDEX
+from backend.hardware.stage import DrivePlan, Stage, StageReading
+from backend.records import Mode
+from backend.runtime.axis import Axis, MoveRecord
+from backend.runtime.commands import ServoConfig
+from backend.runtime.shared import StateView
+from backend.runtime.telemetry import TelemetryRing
+from backend.runtime.worker import StageSpec
 from tests.api.conftest import start_server  # noqa: F401 - the console server fixture
 
 REPO = Path(__file__).resolve().parents[2]
@@ -85,25 +90,49 @@ def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str) -> None
 
 
 class Console:
-    """A control loop on a DeviceStage, as the server runs it, without the HTTP layer."""
+    """One axis of the console on a board (its loop process, as the server runs it), without
+    the HTTP layer."""
 
     def __init__(self, url: str, **config: float) -> None:
-        self.stage = DeviceStage(transport_for(url))
-        self.loop = ControlLoop(self.stage, LoopConfig(-5e-6, 485e-6, **config))
-        self.loop.start()
+        self.axis = Axis(
+            "x", StageSpec(url=url), ServoConfig(-5e-6, 485e-6, **config), (-10e-6, 490e-6)
+        )
+        self.axis.start()
+
+    @property
+    def state(self) -> StateView:
+        return self.axis.state()
 
     @property
     def mode(self) -> str:
-        return self.loop.snapshot.mode
+        return str(self.axis.state().mode)
+
+    @property
+    def ring(self) -> TelemetryRing:
+        return self.axis.ring
+
+    def move(self, target_m: float) -> MoveRecord:
+        return self.axis.move(target_m, "test")
+
+    def settle(self, target_m: float) -> MoveRecord:
+        record = self.move(target_m)
+        wait_for(lambda: record.finished, 20, "finished")
+        assert record.status == "settled", record
+        return record
+
+    def link(self) -> dict[str, Any]:
+        """The board's link counters, as the loop last sent them (every 0.5 s)."""
+        time.sleep(0.6)
+        assert self.axis.link is not None
+        return self.axis.link
 
     def close(self) -> None:
-        self.loop.stop()
-        self.stage.close()
+        self.axis.close()
 
     def first_fault_tick(self, since_seq: int) -> tuple[int, dict[str, float]]:
         """(index, the next sample) of the first fault sample after since_seq."""
-        _, cols = self.loop.ring.read(since_seq)
-        faulted = (cols["mode"] == MODE_INDEX["fault"]).nonzero()[0]
+        _, cols = self.ring.read(since_seq)
+        faulted = (cols["mode"] == Mode.FAULT.code).nonzero()[0]
         assert faulted.size, "no fault sample"
         i = int(faulted[0])
         assert i + 1 < len(cols["mode"]), "no sample after the fault yet"
@@ -122,3 +151,19 @@ def console() -> Iterator[Callable[..., Console]]:
     yield make
     for c in made:
         c.close()
+
+
+def drive(stage: Stage, volts: float, ticks: int, plan: DrivePlan | None = None) -> StageReading:
+    """Hold the VCM at `volts` for `ticks` exchanges (one tick each in lockstep); the newest
+    reading after them."""
+    plan = plan or DrivePlan()
+    plan.vcm_v[: stage.horizon_ticks] = volts
+    plan.count = stage.horizon_ticks
+    newest = stage.readings[0]
+    for _ in range(ticks):
+        stage.send(plan)
+        stage.advance()
+        n = stage.collect()
+        if n:
+            newest = stage.readings[n - 1]
+    return newest

@@ -3,38 +3,28 @@ mode with both drives at zero and the reason named; the console reconnects after
 
 from __future__ import annotations
 
+import os
 import signal
+import threading
+import time
 from collections.abc import Callable
 
+import numpy as np
 import pytest
 
-from backend.runtime import commands as cmd
-from backend.runtime.loop import MoveRecord
+from backend.records import Mode
 from tests.device.conftest import Console, Emulator, wait_for
 
 pytestmark = pytest.mark.timeout(90)
 
 
-def _move(console: Console, target_m: float) -> MoveRecord:
-    record = MoveRecord(f"m{target_m:g}", target_m, "test", 0.0)
-    console.loop.register_move(record)
-    console.loop.submit(cmd.Move(record.move_id, target_m, "test"))
-    return record
-
-
-def _settle(console: Console, target_m: float) -> None:
-    record = _move(console, target_m)
-    wait_for(lambda: record.status not in {"moving", "queued"}, 20, "settled")
-    assert record.status == "settled", record
-
-
 def _assert_safe_within_one_tick(console: Console, since: int, words: str) -> None:
     wait_for(lambda: console.mode == "fault", 10, "in fault")
-    wait_for(lambda: console.loop.ring.next_seq > since + 5, 5, "ticking")
+    wait_for(lambda: console.ring.next_seq > since + 5, 5, "ticking")
     _, after = console.first_fault_tick(since)
     # The tick after the fault was seen: the board reports both drives at zero.
     assert after["vcm_voltage_v"] == 0.0 and after["pzt_voltage_v"] == 0.0
-    fault = console.loop.snapshot.fault or ""
+    fault = console.state.fault or ""
     assert words in fault.lower(), fault
 
 
@@ -56,19 +46,22 @@ def test_a_board_fault_stops_a_hold_safely_and_names_itself(
     words: str,
 ) -> None:
     c = console(start_emulator("--lockstep").tcp_url)
-    _settle(c, 150e-6)
-    assert c.stage.vcm_voltage_v != 0.0  # holding against the preload
-    since = c.loop.ring.next_seq
-    c.stage.inject(fault)
+    c.settle(150e-6)
+    assert c.state.vcm_voltage_v != 0.0  # holding against the preload
+    since = c.ring.next_seq
+    c.axis.inject(fault)
     _assert_safe_within_one_tick(c, since, words)
-    # Reset with the fault still there: still faulted. Cleared and reset: control again.
-    c.loop.submit(cmd.Reset("test"))
-    wait_for(lambda: c.mode == "fault", 5, "faulted again")
-    c.stage.clear_faults()
-    wait_for(lambda: c.loop.ring.next_seq > since + 50, 5, "ticking")
-    c.loop.submit(cmd.Reset("test"))
+    # Reset with the fault still there: refused, saying why. Cleared and reset: control again.
+    answer = c.axis.reset()
+    if fault != "noise_burst":  # the board cannot flag a noise burst: it has nothing to report
+        assert not answer.ok and "still reports" in (answer.reason or ""), answer
+        assert c.mode == "fault"
+    c.axis.clear_faults()
+    wait_for(lambda: c.ring.next_seq > since + 50, 5, "ticking")
+    if c.mode == "fault":
+        assert c.axis.reset().ok
     wait_for(lambda: c.mode == "idle", 5, "idle after reset")
-    _settle(c, 100e-6)
+    c.settle(100e-6)
 
 
 def test_a_lost_link_faults_with_its_reason_and_drives_zero_over_serial(
@@ -76,16 +69,17 @@ def test_a_lost_link_faults_with_its_reason_and_drives_zero_over_serial(
 ) -> None:
     emulator = start_emulator("--lockstep", "--serial")
     c = console(emulator.url("serial"))
-    _settle(c, 150e-6)
-    since = c.loop.ring.next_seq
-    c.stage.inject("drop_frames")
+    c.settle(150e-6)
+    since = c.ring.next_seq
+    c.axis.inject("drop_frames")
     wait_for(lambda: c.mode == "fault", 10, "in fault")
+    state = c.state
     assert f"communication lost with {emulator.serial_url}: no reply in 3 tries" in (
-        c.loop.snapshot.fault or ""
+        state.fault or ""
     )
-    assert c.loop.snapshot.position_um != c.loop.snapshot.position_um  # NaN, not stale
-    wait_for(lambda: c.loop.ring.next_seq > since + 5, 5, "ticking")
-    assert c.stage.link_stats()["links_lost"] >= 1
+    assert state.position_m != state.position_m  # NaN, not stale
+    wait_for(lambda: c.ring.next_seq > since + 5, 5, "ticking")
+    assert c.link()["links_lost"] >= 1
 
 
 def test_a_stuck_table_ends_a_move_in_fault_with_the_drives_at_zero(
@@ -95,14 +89,15 @@ def test_a_stuck_table_ends_a_move_in_fault_with_the_drives_at_zero(
     static friction, or the reference runs away from a table at rest), and the console faults
     on it long before the move's timeout, drives at zero, saying the table is stuck."""
     c = console(start_emulator("--lockstep", "--fault", "friction_x3").tcp_url)
-    started = c.stage.time_s
-    record = _move(c, 300e-6)
+    started = c.state.time_s
+    record = c.move(300e-6)
     wait_for(lambda: c.mode == "fault", 30, "in fault")
+    wait_for(lambda: record.finished, 2, "the move ended")
     assert record.status == "failed"
-    wait_for(lambda: c.stage.vcm_voltage_v == 0.0, 1, "drive at zero")
-    fault = c.loop.snapshot.fault or ""
-    assert fault.startswith("table stuck: no motion"), fault
-    assert c.stage.time_s - started < 1.0, "detected only after a second of stage time"
+    wait_for(lambda: c.state.vcm_voltage_v == 0.0, 1, "drive at zero")
+    state = c.state
+    assert (state.fault or "").startswith("table stuck: no motion"), state.fault
+    assert state.time_s - started < 1.0, "detected only after a second of stage time"
 
 
 def test_the_console_reconnects_when_the_emulator_restarts(
@@ -110,30 +105,71 @@ def test_the_console_reconnects_when_the_emulator_restarts(
 ) -> None:
     first = start_emulator("--lockstep")
     c = console(first.tcp_url)
-    _settle(c, 120e-6)
+    c.settle(120e-6)
     first.stop(signal.SIGKILL)
     wait_for(lambda: c.mode == "fault", 10, "in fault")
-    assert f"communication lost with {first.tcp_url}" in (c.loop.snapshot.fault or "")
+    assert f"communication lost with {first.tcp_url}" in (c.state.fault or "")
     start_emulator("--lockstep", port=first.port)
-    wait_for(lambda: c.stage.link_stats()["reconnects"] >= 1, 20, "reconnected")
+    wait_for(lambda: (c.axis.link or {}).get("reconnects", 0) >= 1, 20, "reconnected")
     # Latched: the link is back, the fault stays until the operator resets.
-    back = c.loop.ring.next_seq
-    wait_for(lambda: c.loop.ring.next_seq > back + 50, 5, "ticking on the new link")
+    back = c.ring.next_seq
+    wait_for(lambda: c.ring.next_seq > back + 50, 5, "ticking on the new link")
     assert c.mode == "fault"
-    c.loop.submit(cmd.Reset("test"))
+    assert c.axis.reset().ok
     wait_for(lambda: c.mode == "idle", 5, "idle after reset")
-    _settle(c, 50e-6)
+    c.settle(50e-6)
 
 
-def test_a_realtime_board_ticked_late_faults_rather_than_steering_blind(
+def test_a_realtime_board_whose_replies_always_come_late_faults_before_the_loop_runs_away(
     start_emulator: Callable[..., Emulator], console: Callable[..., Console]
 ) -> None:
-    """A board on its own clock keeps running between exchanges: when replies come 10 ms late,
-    the drives run unattended that long, and the console faults, drives at zero, saying so."""
+    """Every reply 10 ms late: the loop is closed ten ticks too late to be stable. The console
+    sees the board playing stale predictions most of the time and faults, drives at zero,
+    saying so, before the table could run away."""
     c = console(start_emulator("--realtime", "--fault", "delay_frames=10").tcp_url)
-    assert c.stage.realtime
-    _move(c, 300e-6)
+    assert c.axis.ready is not None and c.axis.ready.board_realtime
+    record = c.move(300e-6)
     wait_for(lambda: c.mode == "fault", 20, "in fault")
-    fault = c.loop.snapshot.fault or ""
-    assert fault.startswith("control loop fell behind the stage:"), fault
-    wait_for(lambda: c.stage.vcm_voltage_v == 0.0, 2, "drive at zero")
+    wait_for(lambda: record.finished, 2, "the move ended")
+    fault = c.state.fault or ""
+    assert "too slow for a board on its own clock" in fault, fault
+    wait_for(lambda: c.state.vcm_voltage_v == 0.0, 2, "drive at zero")
+    _, cols = c.ring.read(record.start_seq)
+    moving = cols["mode"] != Mode.FAULT.code
+    assert np.nanmax(cols["position_um"]) < 320.0  # no runaway past the target
+    assert cols["t_s"][moving][-1] - cols["t_s"][0] < 0.5  # caught within half a second
+
+
+def test_a_realtime_board_plays_the_plan_through_a_late_host_and_the_moves_settle(
+    start_emulator: Callable[..., Emulator], console: Callable[..., Console]
+) -> None:
+    """The console's loop process frozen for 30 ms every 150 ms (SIGSTOP, SIGCONT: a host
+    late by 30 ticks): the board plays the predicted commands meanwhile, the console takes
+    the readings it missed, and the moves settle to 10 nm with no fault (before the horizon,
+    the console faulted "fell behind the stage" at 3 ms)."""
+    c = console(start_emulator("--realtime").tcp_url)
+    pid = c.axis.loop.pid
+    assert pid is not None
+    done = threading.Event()
+
+    def freeze() -> None:
+        while not done.wait(0.15):
+            os.kill(pid, signal.SIGSTOP)
+            time.sleep(0.03)
+            os.kill(pid, signal.SIGCONT)
+
+    freezer = threading.Thread(target=freeze, daemon=True)
+    freezer.start()
+    try:
+        for target_m in (300e-6, 120e-6, 121.23e-6):
+            record = c.settle(target_m)
+            assert record.status == "settled"
+    finally:
+        done.set()
+        freezer.join(2.0)
+    state = c.state
+    assert state.mode == "holding" and abs(state.target_m - state.position_m) <= 10e-9
+    assert state.max_batch >= 25  # an exchange brought the readings of the frozen ticks
+    depths = c.link()["horizon_depths"]
+    assert max(depths) >= 25, depths  # the board played predictions that far ahead
+    assert c.axis.loop.restarts == 0  # 30 ms is not a hang

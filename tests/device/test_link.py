@@ -4,15 +4,18 @@ CRC rejection, bounded retries without double steps, a lost link, the board's wa
 from __future__ import annotations
 
 import socket
+import threading
 import time
+import zlib
 from collections.abc import Callable
 
+import numpy as np
 import pytest
 
 from backend.hardware import protocol as pr
-from backend.hardware.device import DeviceStage, transport_for
-from backend.hardware.stage import StageFault
-from tests.device.conftest import Emulator
+from backend.hardware.device import DeviceError, DeviceStage, transport_for
+from backend.hardware.stage import DrivePlan, StageFault
+from tests.device.conftest import Emulator, drive
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -23,18 +26,16 @@ def test_lockstep_round_trips_advance_the_board_by_exactly_each_interval(
     emulator = start_emulator("--lockstep", "--serial")
     stage = DeviceStage(transport_for(emulator.url(link)))
     try:
-        assert not stage.realtime
-        stage.set_vcm_voltage(2.0)
-        for _ in range(500):
-            stage.advance(1e-3)
-        reading = stage.read()
+        assert not stage.realtime and stage.horizon_ticks == 1
+        reading = drive(stage, 2.0, 500)
         assert reading.time_s == pytest.approx(0.5, abs=1e-9)
         assert reading.faults == StageFault.NONE
-        assert stage.vcm_voltage_v == pytest.approx(2.0, abs=1e-3)
+        assert reading.vcm_voltage_v == pytest.approx(2.0, abs=1e-3)
         assert reading.coil_current_a == pytest.approx(2.0 / 3.657, abs=0.01)  # V / R at rest
         stats = stage.link_stats()
         assert stats["missed"] == 0 and stats["retries"] == 0 and stats["crc_errors"] == 0
         assert stats["replies"] == 501 and 0 < stats["rtt_median_ms"] < 50
+        assert stats["horizon_depths"] == {0: 500}  # each tick played the command sent for it
     finally:
         stage.close()
 
@@ -45,13 +46,12 @@ def test_corrupted_replies_are_rejected_by_crc_counted_and_resent_without_a_doub
     emulator = start_emulator("--lockstep", "--serial", "--fault", "corrupt_frames=4")
     stage = DeviceStage(transport_for(emulator.url(link)), reply_timeout_s=0.05)
     try:
-        for _ in range(200):
-            stage.advance(1e-3)
+        reading = drive(stage, 0.0, 200)
         stats = stage.link_stats()
         assert stats["crc_errors"] >= 45  # every 4th reply
         assert stats["retries"] == stats["crc_errors"] == stats["missed"]
-        assert stage.read().time_s == pytest.approx(0.2, abs=1e-9)  # the repeats did not step
-        assert stage.read().faults == StageFault.NONE
+        assert reading.time_s == pytest.approx(0.2, abs=1e-9)  # the repeats did not step
+        assert reading.faults == StageFault.NONE
     finally:
         stage.close()
     assert "repeats" in emulator.stop()
@@ -63,11 +63,10 @@ def test_dropped_replies_are_retried_and_counted_as_missed(
     emulator = start_emulator("--lockstep", "--fault", "drop_frames=10")
     stage = DeviceStage(transport_for(emulator.tcp_url), reply_timeout_s=0.02)
     try:
-        for _ in range(100):
-            stage.advance(1e-3)
+        reading = drive(stage, 0.0, 100)
         stats = stage.link_stats()
         assert stats["missed"] >= 9 and stats["retries"] == stats["missed"]
-        assert stage.read().time_s == pytest.approx(0.1, abs=1e-9)
+        assert reading.time_s == pytest.approx(0.1, abs=1e-9)
     finally:
         stage.close()
 
@@ -79,12 +78,9 @@ def test_a_silent_board_is_a_communication_fault_with_its_reason(
     emulator = start_emulator("--lockstep")
     stage = DeviceStage(transport_for(emulator.tcp_url), reply_timeout_s=0.05, tries=3)
     try:
-        stage.advance(1e-3)
-        assert stage.read().faults == StageFault.NONE
+        assert drive(stage, 0.0, 1).faults == StageFault.NONE
         stage.inject(fault.split("=", maxsplit=1)[0], float(fault.partition("=")[2] or 0))
-        stage.set_vcm_voltage(1.0)
-        stage.advance(1e-3)
-        reading = stage.read()
+        reading = drive(stage, 1.0, 1)
         assert reading.faults & StageFault.COMMUNICATION
         assert reading.position_m != reading.position_m  # NaN: no stale position
         detail = stage.fault_detail()
@@ -100,14 +96,42 @@ def _raw(port: int) -> tuple[socket.socket, pr.StreamDecoder]:
 
 def _ask(
     sock: socket.socket, dec: pr.StreamDecoder, kind: int, seq: int, body: bytes = b""
-) -> pr.BoardState:
+) -> tuple[pr.BoardState, float]:
+    """A request and its reply: the board's state and the VCM output of its newest reading."""
     sock.sendall(pr.encode(kind, seq, body))
     while True:
         frame = dec.next()
         if frame is not None:
             assert frame.seq == seq and frame.msg_type == kind | pr.REPLY
-            return pr.parse_state(frame.payload)
-        dec.feed(sock.recv(4096))
+            state, n = pr.parse_state(frame.payload)
+            offset = pr.STATE_HEAD.size + (n - 1) * pr.READING.size
+            vcm_v = pr.READING.unpack_from(frame.payload, offset)[2] if n else float("nan")
+            return state, vcm_v
+        dec.feed(sock.recv(65536))
+
+
+def _exchange(
+    sock: socket.socket, dec: pr.StreamDecoder, seq: int, volts: float, have: int = -1
+) -> tuple[pr.BoardState, float]:
+    """One lockstep EXCHANGE playing one tick at `volts`."""
+    enc = pr.ExchangeEncoder()
+    plan = np.full(1, volts)
+    frame = bytes(enc.pack(seq, have, 1, max(have, 0), plan, 1, 0, 0, 0.0, 0.0))
+    return _ask_raw(sock, dec, frame, pr.MsgType.EXCHANGE, seq)
+
+
+def _ask_raw(
+    sock: socket.socket, dec: pr.StreamDecoder, frame: bytes, kind: int, seq: int
+) -> tuple[pr.BoardState, float]:
+    sock.sendall(frame)
+    while True:
+        reply = dec.next()
+        if reply is not None:
+            assert reply.seq == seq and reply.msg_type == kind | pr.REPLY, reply
+            state, n = pr.parse_state(reply.payload)
+            offset = pr.STATE_HEAD.size + (n - 1) * pr.READING.size
+            return state, pr.READING.unpack_from(reply.payload, offset)[2]
+        dec.feed(sock.recv(65536))
 
 
 def test_the_board_zeroes_its_drives_when_heartbeats_stop(
@@ -116,42 +140,103 @@ def test_the_board_zeroes_its_drives_when_heartbeats_stop(
     emulator = start_emulator("--lockstep", "--watchdog-ms", "200")
     sock, dec = _raw(emulator.port)
     with sock:
-        state = _ask(sock, dec, pr.MsgType.SET_VCM, 1, pr.SET_VCM_REQ.pack(3.0))
-        assert state.vcm_voltage_v == pytest.approx(3.0, abs=1e-3) and state.status == 0
+        state, vcm = _exchange(sock, dec, 1, 3.0)
+        state, vcm = _exchange(sock, dec, 2, 3.0, state.tick)
+        assert vcm == pytest.approx(3.0, abs=1e-3) and state.status == 0
         silent_since = time.monotonic()
-        seq = 2
+        seq = 3
         while True:  # READ_STATUS is not a heartbeat: it watches without feeding the watchdog
-            state = _ask(sock, dec, pr.MsgType.READ_STATUS, seq)
+            state, vcm = _ask(sock, dec, pr.MsgType.READ_STATUS, seq)
             seq += 1
-            if state.vcm_voltage_v == 0.0:
+            if state.status & StageFault.COMMUNICATION:
                 break
             assert time.monotonic() - silent_since < 5.0, "drives still on"
             time.sleep(0.01)
         assert time.monotonic() - silent_since >= 0.2
-        assert state.status & StageFault.COMMUNICATION  # latched
-        # Commands are refused (drives stay at zero) until the latch is cleared.
-        state = _ask(sock, dec, pr.MsgType.SET_VCM, seq, pr.SET_VCM_REQ.pack(3.0))
-        assert state.vcm_voltage_v == 0.0
+        # Latched: the plans that come are ignored (drives stay at zero) until it is cleared.
+        state, vcm = _exchange(sock, dec, seq, 3.0, state.tick)
+        assert vcm == 0.0
         clear = pr.CONTROL_REQ.pack(pr.ControlOp.CLEAR_LATCHED, 0, 0.0)
-        assert _ask(sock, dec, pr.MsgType.CONTROL, seq + 1, clear).status == 0
-        state = _ask(sock, dec, pr.MsgType.SET_VCM, seq + 2, pr.SET_VCM_REQ.pack(3.0))
-        assert state.vcm_voltage_v == pytest.approx(3.0, abs=1e-3)
+        assert _ask(sock, dec, pr.MsgType.CONTROL, seq + 1, clear)[0].status == 0
+        state, vcm = _exchange(sock, dec, seq + 2, 3.0, state.tick)
+        state, vcm = _exchange(sock, dec, seq + 3, 3.0, state.tick)
+        assert vcm == pytest.approx(3.0, abs=1e-3)
 
 
-def test_a_realtime_board_keeps_its_own_clock_and_the_driver_waits_for_each_tick(
+def test_an_old_console_is_told_the_versions_and_a_new_one_names_an_old_board(
+    start_emulator: Callable[..., Emulator],
+) -> None:
+    """A frame of wire protocol version 1 gets an ERROR reply saying which versions; a v2
+    console facing a board that speaks only version 1 refuses to start, saying so."""
+    emulator = start_emulator("--lockstep")
+    sock, dec = _raw(emulator.port)
+    with sock:
+        old = bytearray(pr.encode(pr.MsgType.READ_STATUS, 77))
+        old[2] = 1
+        old[-4:] = pr.CRC.pack(zlib.crc32(bytes(old[:-4])))
+        sock.sendall(bytes(old))
+        while (frame := dec.next()) is None:
+            dec.feed(sock.recv(4096))
+        assert frame.msg_type == pr.MsgType.ERROR | pr.REPLY and frame.seq == 77
+        assert b"version 1 is not supported" in frame.payload
+        assert b"speaks version 2" in frame.payload
+
+    # A board of version 1: it answers only frames of its own version, in its own version.
+    listener = socket.create_server(("127.0.0.1", 0))
+    port = listener.getsockname()[1]
+
+    def old_board() -> None:
+        listener.settimeout(10.0)
+        while True:
+            try:
+                conn, _ = listener.accept()
+            except OSError:
+                return
+            with conn:
+                conn.settimeout(2.0)
+                try:
+                    data = conn.recv(4096)
+                except OSError:
+                    continue
+                if data[:2] == pr.MAGIC.to_bytes(2, "little") and data[2] == 1:
+                    reply = bytearray(pr.encode(pr.MsgType.READ_STATUS | pr.REPLY, 0))
+                    reply[2] = 1
+                    reply[-4:] = pr.CRC.pack(zlib.crc32(bytes(reply[:-4])))
+                    conn.sendall(bytes(reply))
+                    return
+
+    thread = threading.Thread(target=old_board, daemon=True)
+    thread.start()
+    with listener, pytest.raises(DeviceError, match="version 1") as caught:
+        DeviceStage(transport_for(f"tcp://127.0.0.1:{port}"), reply_timeout_s=0.05)
+    assert "this console speaks version 2" in str(caught.value)
+    thread.join(5.0)
+
+
+def test_a_realtime_board_keeps_its_own_clock_and_sends_every_reading_it_took(
     start_emulator: Callable[..., Emulator],
 ) -> None:
     emulator = start_emulator("--realtime")
     stage = DeviceStage(transport_for(emulator.tcp_url))
     try:
-        assert stage.realtime
-        start_board, start_wall = stage.time_s, time.monotonic()
-        for _ in range(300):
-            stage.advance(1e-3)
+        assert stage.realtime and stage.horizon_ticks == 50
+        plan = DrivePlan()
+        stage.send(plan)
+        stage.advance()
+        n = stage.collect()
+        start_board, start_wall = stage.readings[n - 1].time_s, time.monotonic()
+        times: list[float] = []
+        for _ in range(30):  # exchanges 10 ms apart: ten readings each, none lost
+            time.sleep(0.01)
+            plan.zero(stage.horizon_ticks)
+            stage.send(plan)
+            stage.advance()
+            times += [stage.readings[i].time_s for i in range(stage.collect())]
         wall = time.monotonic() - start_wall
-        assert wall >= 0.29  # advance() blocked for the ticks
-        board = stage.read().time_s - start_board
+        ticks = np.round(np.diff([start_board, *times]) * 1e3)
+        assert set(ticks.tolist()) == {1.0}  # every tick's reading, each once, in order
+        board = times[-1] - start_board
         assert 0.5 * wall <= board <= wall + 0.05  # the board's time followed the wall clock
-        assert stage.read().faults == StageFault.NONE
+        assert stage.readings[0].faults == StageFault.NONE
     finally:
         stage.close()

@@ -1,5 +1,7 @@
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, status
 
 from backend.api.deps import AuthDep, ClientDep, ServiceDep
@@ -22,7 +24,7 @@ def estop(service: ServiceDep, client: ClientDep) -> dict[str, str]:
 
 
 @router.post("/reset", status_code=status.HTTP_202_ACCEPTED, dependencies=[AuthDep])
-def reset(service: ServiceDep, client: ClientDep) -> dict[str, str]:
-    """Clear a fault or an e-stop; the stage comes back idle."""
-    service.reset(client)
-    return {"status": "idle"}
+def reset(service: ServiceDep, client: ClientDep) -> dict[str, Any]:
+    """Clear a fault or an e-stop; the stage comes back idle (or jogs back into the sensor's
+    range). 409 with the reason if the stage still reports the fault."""
+    return service.reset(client)

@@ -37,7 +37,7 @@ def jog_step(body: JogStep, service: ServiceDep, client: ClientDep) -> dict[str,
 @router.get("/moves/{move_id}")
 def get_move(move_id: str, service: ServiceDep) -> dict[str, Any]:
     """A move's status and, once finished, its metrics (spec/metrics.md)."""
-    record = service.loop.move(move_id)
+    record = service.move_record(move_id)
     if record is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no move {move_id!r}")
     return record.as_dict()

@@ -4,6 +4,7 @@ from fastapi import APIRouter, HTTPException, status
 
 from backend.api.deps import AuthDep, ClientDep, ServiceDep
 from backend.api.schemas import FaultRequest
+from backend.runtime.service import ConsoleService
 
 router = APIRouter(tags=["simulator"])
 
@@ -11,7 +12,7 @@ router = APIRouter(tags=["simulator"])
 @router.post("/sim/faults", status_code=status.HTTP_202_ACCEPTED, dependencies=[AuthDep])
 def inject(body: FaultRequest, service: ServiceDep, client: ClientDep) -> dict[str, str]:
     """Make the simulated stage report a fault (tests and demos); 404 on a real stage."""
-    if not hasattr(service.stage, "inject"):
+    if not _can_inject(service):
         raise HTTPException(status.HTTP_404_NOT_FOUND, "fault injection needs the simulator")
     service.inject_fault(client, body.fault)
     return {"status": "injected"}
@@ -19,9 +20,13 @@ def inject(body: FaultRequest, service: ServiceDep, client: ClientDep) -> dict[s
 
 @router.delete("/sim/faults", dependencies=[AuthDep])
 def clear(service: ServiceDep, client: ClientDep) -> dict[str, str]:
-    clear_faults = getattr(service.stage, "clear_faults", None)
-    if clear_faults is None:
+    if not _can_inject(service):
         raise HTTPException(status.HTTP_404_NOT_FOUND, "fault injection needs the simulator")
-    clear_faults()
-    service.audit.record(client, "clear faults", "ok")
+    service.clear_faults(client)
     return {"status": "cleared"}
+
+
+def _can_inject(service: ConsoleService) -> bool:
+    """The simulator, or the emulated board (which takes the same faults over the link)."""
+    ready = service.first.ready
+    return ready is not None and (ready.stage_name in ("simulator", "device"))

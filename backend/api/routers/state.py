@@ -2,7 +2,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 from fastapi import APIRouter
 
 from backend.api.deps import ServiceDep
@@ -19,25 +18,7 @@ def state(service: ServiceDep) -> dict[str, Any]:
 
 @router.get("/diagnostics")
 def diagnostics(service: ServiceDep) -> dict[str, Any]:
-    """The control loop's timing: lag of each tick behind its deadline, overruns, ticks; and
-    samples the recorder missed (should stay 0)."""
-    lags = service.loop.stats.recent()
-    stats = service.loop.stats
-    if lags.size:
-        median, p99, worst = (
-            float(np.median(lags)) * 1e3,
-            float(np.percentile(lags, 99)) * 1e3,
-            float(lags.max()) * 1e3,
-        )
-    else:
-        median = p99 = worst = 0.0
-    return {
-        "ticks": stats.count,
-        "overruns": stats.overruns,
-        "lag_median_ms": median,
-        "lag_p99_ms": p99,
-        "lag_max_ms": worst,
-        "lag_window_ticks": int(lags.size),
-        "recorder_lost_samples": service.recorder.lost_samples,
-        "loop_alive": service.loop.alive,
-    }
+    """The control loop's timing and health: lateness of each exchange behind its deadline,
+    overruns, exchanges that brought more than one reading (a late host), the real-time
+    priority the loop process got, the board's link; samples the recorder missed."""
+    return service.diagnostics()

@@ -1,0 +1,230 @@
+"""An axis's loop process as the server sees it: start it, talk to it, watch it, replace it.
+
+Commands go down a pipe from a sender thread (a request only queues them); Stop and E-STOP also
+ring doorbells in shared memory, which the loop reads at every tick. Events come up another pipe
+to a pump thread. A watchdog thread looks at the loop's heartbeat every few milliseconds: a
+process that ended, a loop that has not ticked for HANG_S, or an E-STOP not taken within
+ESTOP_ACK_S is killed and replaced by a new process that starts latched in fault with the cause,
+so the state stays readable, the drives are at zero (a board's horizon and watchdog see to it
+when the process that drove it is gone) and Reset works as after any fault.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import queue
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from multiprocessing.connection import Connection
+from typing import Any
+
+from backend.runtime import commands as cmd
+from backend.runtime.shared import AxisShared
+from backend.runtime.worker import Failed, LoopSpec, Ready, main
+
+HANG_S = 0.05  # a loop that has not ticked for this long is hung
+ESTOP_ACK_S = 0.05  # an e-stop the loop has not taken within this is forced
+WATCH_S = 0.005
+START_TIMEOUT_S = 60.0
+_CTX = mp.get_context("spawn")
+
+
+class LoopStartError(RuntimeError):
+    """The loop process could not start its stage; the message is its reason."""
+
+
+class LoopProcess:
+    def __init__(
+        self,
+        spec: LoopSpec,
+        shared: AxisShared,
+        on_event: Callable[[float, object], None],
+        on_lost: Callable[[str], None],
+        restart_spec: Callable[[LoopSpec, str], LoopSpec] | None = None,
+    ) -> None:
+        self.spec = spec
+        self.shared = shared
+        self._on_event = on_event
+        self._on_lost = on_lost
+        self._restart_spec = restart_spec or (lambda s, reason: replace(s, fault=reason))
+        self._outgoing: queue.SimpleQueue[object] = queue.SimpleQueue()
+        self._proc: Any = None
+        self._commands: Connection | None = None
+        self._events: Connection | None = None
+        self._ready = threading.Event()
+        self._lock = threading.Lock()  # start/restart/close, never held by a request
+        self._closing = False
+        self._estop_due: float | None = None
+        self.ready: Ready | None = None
+        self.failure: str | None = None
+        self.lost: str | None = None  # the latest cause the watchdog acted on
+        self.restarts = 0
+        self._threads: list[threading.Thread] = []
+
+    # --- life ----------------------------------------------------------------------------------
+    def start(self, timeout_s: float = START_TIMEOUT_S) -> Ready:
+        self._spawn(self.spec)
+        if not self._ready.wait(timeout_s):
+            self._kill()
+            raise LoopStartError(f"the control loop of axis {self.spec.axis} did not start")
+        if self.ready is None:
+            raise LoopStartError(self.failure or "the control loop ended at start")
+        for target, name in ((self._send_loop, "commands"), (self._watch, "loop-watchdog")):
+            t = threading.Thread(target=target, name=f"{name}-{self.spec.axis}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self.ready
+
+    def _spawn(self, spec: LoopSpec) -> None:
+        commands_rx, commands_tx = _CTX.Pipe(duplex=False)
+        events_rx, events_tx = _CTX.Pipe(duplex=False)
+        proc = _CTX.Process(
+            target=main,
+            args=(spec, commands_rx, events_tx),
+            name=f"piezo-loop-{spec.axis}",
+            daemon=True,
+        )
+        self._ready.clear()
+        self.ready = None
+        self.failure = None
+        self.shared.clear_heartbeat()
+        proc.start()
+        commands_rx.close()
+        events_tx.close()
+        self._proc, self._commands, self._events = proc, commands_tx, events_rx
+        pump = threading.Thread(
+            target=self._pump, args=(events_rx,), name=f"events-{spec.axis}", daemon=True
+        )
+        pump.start()
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Shutdown (drives to zero in the loop), then wait; kill if it does not end."""
+        with self._lock:
+            self._closing = True
+            self._outgoing.put(cmd.Shutdown())
+            proc = self._proc
+            if proc is not None:
+                proc.join(timeout_s)
+                if proc.is_alive():
+                    self._kill()
+            self._outgoing.put(None)
+
+    @property
+    def alive(self) -> bool:
+        return self._proc is not None and self._proc.is_alive() and self.ready is not None
+
+    @property
+    def pid(self) -> int | None:
+        return None if self._proc is None else self._proc.pid
+
+    # --- talking -----------------------------------------------------------------------------
+    def send(self, command: object) -> None:
+        """Queue a command for the loop (never blocks)."""
+        self._outgoing.put(command)
+
+    def estop(self) -> None:
+        """The doorbell first (read at every tick, no parsing), then the watchdog's deadline."""
+        self.shared.ring_estop()
+        self._estop_due = time.monotonic() + ESTOP_ACK_S
+
+    def stop(self) -> None:
+        self.shared.ring_stop()
+
+    def _send_loop(self) -> None:
+        while True:
+            item = self._outgoing.get()
+            if item is None:
+                return
+            conn = self._commands
+            if conn is None:
+                continue
+            try:
+                conn.send(item)
+            except (OSError, ValueError):
+                continue  # the process is gone: the watchdog replaces it
+
+    def _pump(self, conn: Connection) -> None:
+        while True:
+            try:
+                wall, event = conn.recv()
+            except (EOFError, OSError):
+                if self.ready is None and self.failure is None:
+                    self.failure = "the control loop process ended at start"
+                    self._ready.set()
+                return
+            if isinstance(event, Ready):
+                self.ready = event
+                self._ready.set()
+            elif isinstance(event, Failed):
+                self.failure = event.message
+                self._ready.set()
+            self._on_event(wall, event)
+
+    # --- the watchdog ------------------------------------------------------------------------
+    def _watch(self) -> None:
+        last = time.monotonic()
+        while not self._closing:
+            time.sleep(WATCH_S)
+            now = time.monotonic()
+            late = now - last > HANG_S / 2  # this thread was not running: judge nothing
+            last = now
+            if self._closing or late or self.ready is None:
+                continue
+            reason = self._verdict(now)
+            if reason is not None:
+                self._replace(reason)
+                last = time.monotonic()
+
+    def _verdict(self, now: float) -> str | None:
+        proc = self._proc
+        if proc is not None and not proc.is_alive():
+            code = proc.exitcode
+            if code is not None and code < 0:
+                with contextlib.suppress(ValueError):
+                    return f"control loop process killed by {signal.Signals(-code).name}"
+            return f"control loop process ended (exit status {code})"
+        beat = self.shared.heartbeat()
+        if beat > 0.0 and now - beat > HANG_S:
+            return (
+                f"control loop stopped ticking: no exchange for {(now - beat) * 1e3:.0f} ms "
+                f"(limit {HANG_S * 1e3:g} ms)"
+            )
+        due = self._estop_due
+        if due is not None:
+            seen = self.shared.read().estop_seen
+            if seen >= self.shared.estop_rung:
+                self._estop_due = None
+            elif now > due:
+                return f"e-stop: the control loop did not take it within {ESTOP_ACK_S * 1e3:g} ms"
+        return None
+
+    def _replace(self, reason: str) -> None:
+        """Kill what is there, report the loss, start a new loop latched with the cause."""
+        with self._lock:
+            if self._closing:
+                return
+            self.lost = reason
+            self._estop_due = None
+            self._kill()
+            self._on_lost(reason)
+            spec = self._restart_spec(self.spec, reason)
+            self.restarts += 1
+            self._spawn(spec)
+        if not self._ready.wait(START_TIMEOUT_S) or self.ready is None:
+            self.failure = self.failure or "the replacement control loop did not start"
+            self._on_lost(f"{reason}; {self.failure}")
+
+    def _kill(self) -> None:
+        proc = self._proc
+        if proc is not None and proc.is_alive():
+            proc.kill()
+            proc.join(5.0)
+        for conn in (self._commands, self._events):
+            if conn is not None:
+                with contextlib.suppress(OSError):
+                    conn.close()
+        self._commands = None

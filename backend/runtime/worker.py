@@ -1,0 +1,351 @@
+"""The loop process of one axis: its stage driver, servo and clock, alone in an interpreter.
+
+Started by the server (`LoopProcess`) with the spawn method; it shares no GIL with the web
+server. It asks for real-time priority, locked memory and no garbage collector, builds its stage
+(the simulator, or a board over the wire protocol), and then runs one exchange per tick on
+absolute deadlines: the doorbells (E-STOP, Stop) and the commands that came, the readings that
+arrived, a servo tick on each, the plan out. After a late wake-up it catches up: a simulation
+by running the missed ticks back to back, a board on its own clock by taking the readings it
+kept. It writes the state into shared memory after every exchange and sends events (moves,
+answers, faults) through a pipe, written without blocking so the tick never waits on it.
+
+It ends on Shutdown, SIGTERM, or when the server goes away (its pipe closes, or the parent
+dies: PR_SET_PDEATHSIG), always with both drives at zero.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import math
+import os
+import pickle
+import signal
+import struct
+import time
+import traceback
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from typing import Any
+
+from backend.control.model import NominalModel
+from backend.hardware import rtsched
+from backend.hardware.stage import Stage
+from backend.runtime import commands as cmd
+from backend.runtime.servo import Servo
+from backend.runtime.shared import AxisShared, S
+
+_PR_SET_PDEATHSIG = 1
+MAX_ERRORS = 20  # consecutive tick errors before the process gives up (the server restarts it)
+STATS_PERIOD_S = 0.5
+
+
+@dataclass(frozen=True, slots=True)
+class StageSpec:
+    """How the loop process builds its stage: "sim" (with a plant) or a board's URL."""
+
+    url: str = "sim"
+    plant: dict[str, Any] | None = None  # StageParams values; None: the reference plant
+    seed: int = 0
+    initial_position_m: float = 0.0
+    start_time_s: float = 0.0
+    horizon_ticks: int = 50
+
+    @property
+    def simulated(self) -> bool:
+        return self.url == "sim"
+
+
+@dataclass(frozen=True, slots=True)
+class LoopSpec:
+    axis: str
+    stage: StageSpec
+    config: cmd.ServoConfig
+    shared_path: str
+    fault: str | None = None  # start latched (a restart after the loop died or hung)
+    rt_priority: int | None = rtsched.DEFAULT_PRIORITY
+
+
+@dataclass(frozen=True, slots=True)
+class Ready:
+    """The loop runs: what it got from the OS, what its stage is."""
+
+    pid: int
+    realtime: dict[str, object]
+    realtime_text: str
+    stage_name: str
+    stage_url: str
+    board_realtime: bool
+    horizon_ticks: int
+
+
+@dataclass(frozen=True, slots=True)
+class Failed:
+    """The loop could not start (a stage that cannot be reached): the message says why."""
+
+    message: str
+
+
+@dataclass(frozen=True, slots=True)
+class Stats:
+    link: dict[str, Any] | None
+
+
+@dataclass(frozen=True, slots=True)
+class StallReplay:
+    replay: dict[str, Any]
+
+
+def build_stage(spec: StageSpec) -> Stage:
+    if spec.simulated:
+        from backend.hardware.sim_stage import SimulatedStage
+        from sim import StageParams
+
+        params = StageParams.from_mapping(spec.plant) if spec.plant else StageParams.reference()
+        return SimulatedStage(
+            params,
+            seed=spec.seed,
+            initial_position_m=spec.initial_position_m,
+            start_time_s=spec.start_time_s,
+        )
+    from backend.hardware.device import DeviceStage, transport_for
+
+    return DeviceStage(transport_for(spec.url), horizon_ticks=spec.horizon_ticks)
+
+
+def _die_with_parent() -> None:
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass  # not Linux: the closed pipe still ends the loop
+
+
+class _Outbox:
+    """Events to the server on the pipe, written without blocking by the loop's own thread:
+    a second thread would hold the GIL at normal priority (an inversion that stalled the
+    loop for tens of ms), and a full pipe must never stop a tick. Bytes that do not fit wait
+    for the next flush. The framing is multiprocessing's, so the server reads with recv()."""
+
+    def __init__(self, conn: Connection) -> None:
+        self._conn = conn
+        self._fd = conn.fileno()
+        os.set_blocking(self._fd, False)
+        self._buf = bytearray()
+
+    def put(self, event: object) -> None:
+        data = pickle.dumps((time.monotonic(), event), protocol=pickle.HIGHEST_PROTOCOL)
+        self._buf += struct.pack("!i", len(data))
+        self._buf += data
+        self.flush()
+
+    def flush(self) -> None:
+        buf = self._buf
+        while buf:
+            try:
+                written = os.write(self._fd, buf)
+            except BlockingIOError:
+                return
+            except OSError:
+                buf.clear()  # the server is gone
+                return
+            del buf[:written]
+
+    def close(self, timeout_s: float = 1.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while self._buf and time.monotonic() < deadline:
+            self.flush()
+            time.sleep(0.001)
+        with contextlib.suppress(OSError):
+            self._conn.close()
+
+
+def main(spec: LoopSpec, commands: Connection, events: Connection) -> None:
+    """The loop process's entry point."""
+    _die_with_parent()
+    running = [True]
+
+    def on_term(*_: object) -> None:
+        running[0] = False
+
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the server, which stops us
+    outbox = _Outbox(events)
+    shared = AxisShared.attach(spec.shared_path)
+    try:
+        stage = build_stage(spec.stage)
+    except Exception as exc:  # a stage that cannot be built or reached: say why and end
+        outbox.put(Failed(str(exc) or repr(exc)))
+        outbox.close()
+        return
+    try:
+        servo = Servo(
+            stage, spec.config, NominalModel.reference(), shared.ring, outbox.put, spec.fault
+        )
+        _Clock(stage, servo, shared, commands, outbox, spec, running).run()
+    finally:
+        stage.zero_drives()
+        with contextlib.suppress(Exception):  # ending anyway: the board's watchdog covers it
+            stage.advance()  # the zero plan reaches a board before the link closes
+        stage.close()
+        outbox.close()
+
+
+class _Clock:
+    """Absolute deadlines, one exchange each; the state into shared memory after each."""
+
+    def __init__(
+        self,
+        stage: Stage,
+        servo: Servo,
+        shared: AxisShared,
+        commands: Connection,
+        outbox: _Outbox,
+        spec: LoopSpec,
+        running: list[bool],
+    ) -> None:
+        self.stage, self.servo, self.shared = stage, servo, shared
+        self.commands, self.outbox, self.spec, self.running = commands, outbox, spec, running
+        self.estop_seen = shared.estop_rung
+        self.stop_seen = shared.stop_rung
+        self.overruns = 0
+        self.iterations = 0
+        self.ticks = 0
+        self.max_batch = 0
+        self.late = 0
+        self.errors = 0
+        self.pid = os.getpid()
+
+    def run(self) -> None:
+        stage, servo, shared = self.stage, self.servo, self.shared
+        stage.keepalive = lambda: shared.set_heartbeat(time.monotonic())
+        sched = rtsched.make_realtime(self.spec.rt_priority)
+        url = getattr(stage, "url", "sim")
+        self.outbox.put(
+            Ready(
+                pid=self.pid,
+                realtime=sched.as_dict(),
+                realtime_text=sched.describe(),
+                stage_name=stage.name,
+                stage_url=url,
+                board_realtime=stage.realtime,
+                horizon_ticks=stage.horizon_ticks,
+            )
+        )
+        tick_s = stage.tick_s
+        realtime = stage.realtime
+        n = stage.collect()
+        if n:
+            servo.observe(stage.readings[n - 1])
+        t0 = time.perf_counter()
+        k = 0
+        next_stats = 0.0
+        perf, sleep, mono = time.perf_counter, time.sleep, time.monotonic
+        while self.running[0]:
+            due = t0 + k * tick_s
+            now = perf()
+            if now < due:
+                sleep(due - now)
+                now = perf()
+            lag = now - due
+            shared.add_lag(lag)
+            if lag > tick_s:
+                self.overruns += 1
+            if not self._inbox():
+                break
+            try:
+                stage.refresh()
+                n = stage.collect()
+                readings = stage.readings
+                for i in range(n):
+                    servo.tick(readings[i], i == n - 1)
+                if n == 0:
+                    servo.resend()
+                stage.advance()
+                self.errors = 0
+            except Exception as exc:  # a defect: the stage safe, the fault latched, go on
+                self.errors += 1
+                stage.zero_drives()
+                detail = traceback.format_exception_only(exc)[-1].strip()
+                servo.fault_now(f"control loop error: {detail}")
+                if self.errors >= MAX_ERRORS:
+                    raise
+                n = 0
+            self.ticks += n
+            self.max_batch = max(self.max_batch, n)
+            if n > 1:
+                self.late += 1
+            self._publish(lag, mono())
+            self._replay()
+            self.outbox.flush()
+            if now >= next_stats:
+                next_stats = now + STATS_PERIOD_S
+                self.outbox.put(Stats(stage.link_stats()))
+            k += 1
+            if realtime and lag > tick_s:
+                # A board keeps its own clock: skip the deadlines missed, do not rush them.
+                k = int((perf() - t0) / tick_s) + 1
+
+    def _inbox(self) -> bool:
+        """The doorbells first, then the commands; False on Shutdown or a closed pipe."""
+        shared, servo = self.shared, self.servo
+        rung = shared.estop_rung
+        if rung != self.estop_seen:
+            self.estop_seen = rung
+            servo.command(cmd.Estop())
+        rung = shared.stop_rung
+        if rung != self.stop_seen:
+            self.stop_seen = rung
+            servo.command(cmd.Stop())
+        try:
+            while self.commands.poll():
+                c = self.commands.recv()
+                if isinstance(c, cmd.Shutdown):
+                    return False
+                try:
+                    servo.command(c)
+                except (ValueError, NotImplementedError) as exc:
+                    servo.fault_now(f"command {type(c).__name__} failed: {exc}")
+        except (EOFError, OSError):
+            return False  # the server is gone
+        return True
+
+    def _publish(self, lag_s: float, now_mono: float) -> None:
+        servo, shared = self.servo, self.shared
+        s = shared.begin_write()
+        s[S.MODE] = servo.mode.code
+        s[S.POSITION_M] = servo.position_m
+        s[S.TARGET_M] = servo.target_m
+        s[S.CURRENT_A] = servo.current_a
+        s[S.VCM_V] = servo.vcm_voltage_v
+        s[S.PZT_V] = servo.pzt_voltage_v
+        s[S.TIME_S] = servo.time_s
+        s[S.PULSES] = servo.controller.pulses
+        s[S.IN_POSITION] = 1.0 if servo.in_position else 0.0
+        s[S.FAULTS] = servo.faults
+        s[S.LAG_S] = lag_s
+        s[S.OVERRUNS] = self.overruns
+        s[S.ITERATIONS] = self.iterations
+        s[S.HEARTBEAT] = now_mono
+        s[S.ESTOP_SEEN] = self.estop_seen
+        s[S.STOP_SEEN] = self.stop_seen
+        s[S.PID] = self.pid
+        s[S.TICKS] = self.ticks
+        s[S.MAX_BATCH] = self.max_batch
+        s[S.LATE_EXCHANGES] = self.late
+        s[S.PULSES_DROPPED] = self.stage.pulses_dropped
+        s[S.HORIZON_TICKS] = self.stage.horizon_ticks
+        s[S.READY] = 1.0
+        v = servo.controller.velocity_m_per_s
+        s[S.VELOCITY_M_S] = v if math.isfinite(v) else 0.0
+        if servo.fault_changed:
+            shared.write_text(servo.fault)
+            servo.fault_changed = False
+        shared.end_write()
+        self.iterations += 1
+
+    def _replay(self) -> None:
+        replay = getattr(self.stage, "stall_replay", None)
+        if replay is not None:
+            self.stage.stall_replay = None  # type: ignore[attr-defined]
+            self.outbox.put(StallReplay(replay))

@@ -1,0 +1,120 @@
+"""The servo, the one tick that runs live and in scenarios: resets that say why they refuse,
+limits that cannot be narrowed under the stage, and a board on its own clock that carries the
+table through a late host on the plan it was sent."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from backend.records import Mode
+from backend.runtime import commands as cmd
+from tests.runtime.harness import BoardRun, Lockstep
+
+
+def test_a_reset_while_the_stage_still_reports_the_fault_is_refused_saying_why() -> None:
+    run = Lockstep(start_m=100e-6)
+    run.settle(150e-6)
+    run.command(cmd.InjectFault("amplifier_overload"))
+    run.ticks(2)
+    assert run.servo.mode == Mode.FAULT and "amplifier overload" in (run.servo.fault or "")
+    answer = run.reset()
+    assert not answer.ok and answer.mode == Mode.FAULT
+    assert answer.reason == "reset refused: the stage still reports amplifier overload"
+    run.ticks(20)
+    assert run.servo.mode == Mode.FAULT and run.stage.vcm_voltage_v == 0.0
+    run.command(cmd.ClearFaults())
+    answer = run.reset()
+    assert answer.ok and answer.mode == Mode.IDLE
+    assert run.settle(120e-6).status == "settled"
+
+
+def test_a_reset_with_nothing_to_reset_says_so_and_changes_nothing() -> None:
+    run = Lockstep(start_m=100e-6)
+    run.settle(110e-6)
+    answer = run.reset()
+    assert answer.ok and answer.reason == "nothing to reset" and answer.mode == Mode.HOLDING
+
+
+def test_limits_that_exclude_where_the_stage_rests_are_refused() -> None:
+    run = Lockstep(start_m=100e-6)
+    run.settle(100e-6)
+    answer = run.configure(soft_min_m=200e-6, soft_max_m=300e-6)
+    assert not answer.ok
+    assert answer.reason is not None and "the stage is at 100.0 um" in answer.reason
+    assert run.servo.config.soft_min_m == -5e-6  # nothing changed
+    assert run.configure(soft_min_m=50e-6, soft_max_m=300e-6).ok
+
+
+def test_limits_narrowed_under_a_move_to_a_target_outside_them_are_refused_naming_it() -> None:
+    run = Lockstep(start_m=100e-6)
+    move_id = run.move(400e-6)
+    run.ticks(30)
+    answer = run.configure(soft_max_m=200e-6)
+    assert not answer.ok and answer.reason is not None
+    assert f"move {move_id} to 400.0 um is under way" in answer.reason
+    ended = run.settle(400e-6)
+    assert ended.status == "settled"
+    # Narrowing that keeps the target inside is taken at once.
+    assert run.configure(soft_max_m=450e-6).ok
+
+
+def test_the_controller_changes_only_at_rest() -> None:
+    run = Lockstep(start_m=100e-6)
+    run.move(300e-6)
+    run.ticks(20)
+    answer = run.configure(controller="paper")
+    assert not answer.ok and "only at rest" in (answer.reason or "")
+    run.until(lambda s: s.mode == Mode.HOLDING, 3.0, "holding")
+    assert run.configure(controller="pid").ok
+    assert run.servo.controller.name == "pid"
+
+
+def test_a_move_outside_the_servos_own_limits_is_refused_even_if_the_api_let_it_through() -> None:
+    run = Lockstep(start_m=100e-6)
+    ended = run.settle(486e-6)
+    assert ended.status == "failed" and "outside the soft limits" in (ended.reason or "")
+    assert run.servo.mode == Mode.IDLE
+
+
+# --- a board on its own clock, a late host -------------------------------------------------------
+def _host_late(every: int, length: int) -> object:
+    return lambda tick: every > 0 and tick % every < length
+
+
+@pytest.mark.parametrize(("every", "length"), [(150, 30), (400, 48)])
+def test_the_plan_carries_the_table_through_a_late_host_and_every_move_settles(
+    every: int, length: int
+) -> None:
+    """The host late by `length` ms every `every` ms, anywhere in the moves (breakaway, rough,
+    precision): the board plays the predicted commands, and every move settles to 10 nm."""
+    run = BoardRun(start_m=250e-6, seed=1, late=_host_late(every, length))  # type: ignore[arg-type]
+    rng = np.random.default_rng(4)
+    for target in rng.uniform(20e-6, 480e-6, size=8):
+        ended = run.settle(float(target), seconds=2.0)
+        assert ended.status == "settled", (target, ended, run.servo.fault)
+        run.ticks(200)
+    assert run.servo.fault is None
+    links = run.stage.link_stats()
+    assert max(links["horizon_depths"]) >= length - 1  # the board played that far ahead
+
+
+def test_every_pulse_the_controller_counted_was_fired_once_none_decided_on_stale_readings() -> None:
+    run = BoardRun(start_m=250e-6, seed=2, late=_host_late(37, 9))  # type: ignore[arg-type]
+    for target in (252.003e-6, 251.07e-6, 253.5e-6):
+        assert run.settle(target, seconds=2.0).status == "settled"
+    assert run.servo.controller.pulses > 0
+    fired = run.board.pulses_fired
+    assert run.servo.controller.pulses == fired + run.board.pulses_dropped
+    assert run.board.pulses_dropped == run.stage.pulses_dropped
+
+
+def test_a_host_that_is_always_late_faults_saying_so_before_the_table_runs_away() -> None:
+    run = BoardRun(start_m=250e-6, late=lambda tick: tick % 12 != 0)  # one exchange in 12 ms
+    move_id = run.move(400e-6)
+    run.until(lambda s: s.mode == Mode.FAULT, 1.0, "in fault")
+    assert "too slow for a board on its own clock" in (run.servo.fault or "")
+    ended = run.ended(move_id)
+    assert ended is not None and ended.status == "failed"
+    _, cols = run.ring.read(0)
+    assert np.nanmax(cols["position_um"]) < 420.0
