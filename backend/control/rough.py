@@ -22,7 +22,10 @@ from backend.control.profile import Profile, QuinticProfile, RampProfile, Triple
 BREAKAWAY, TRACKING = 0, 1
 HOLD_TICKS = 3  # predictions that keep this tick's drive: the plan's normal transport delay
 # A table that has not broken away at this multiple of the static friction it was expected to
-# have is stuck (a jammed guide, a crash into something): the supervisor faults on it.
+# have is stuck (a jammed guide, a crash into something): the supervisor faults on it. Expected
+# means the larger of the model's and the learned value: the learned one can dip after a stop
+# in mid-slip, and a stall judged on it faulted a table that was breaking away normally (the
+# "table stuck" faults seen on busy machines, where stops land at other phases of a move).
 STALL_FACTOR = 2.0
 
 
@@ -125,7 +128,8 @@ class RoughMove:
     @property
     def stalled(self) -> bool:
         """Still stuck at STALL_FACTOR times the expected static friction."""
-        return self._phase == BREAKAWAY and self._force_n > STALL_FACTOR * self._static_n
+        expected = max(self._static_n, self._model.static_friction_n)
+        return self._phase == BREAKAWAY and self._force_n > STALL_FACTOR * expected
 
     def start(
         self,

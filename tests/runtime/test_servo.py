@@ -118,3 +118,25 @@ def test_a_host_that_is_always_late_faults_saying_so_before_the_table_runs_away(
     assert ended is not None and ended.status == "failed"
     _, cols = run.ring.read(0)
     assert np.nanmax(cols["position_um"]) < 420.0
+
+
+@pytest.mark.parametrize(
+    ("start_um", "offset_ticks", "gap_ticks"), [(50, 230, 1), (400, 138, 0), (400, 391, 2)]
+)
+def test_stops_landing_anywhere_in_a_paper_move_never_read_as_a_stuck_table(
+    start_um: float, offset_ticks: int, gap_ticks: int
+) -> None:
+    """Stop a paper-tuning move at some tick, start the move back, stop that one too: on a busy
+    machine stops land at any phase of a move. These phases left the learned friction low, and
+    the stall was judged against it: "table stuck ... at 3.0 N", the static friction itself."""
+    start, there = start_um * 1e-6, (450.0 - start_um) * 1e-6
+    run = Lockstep(start_m=start, controller="paper", seed=offset_ticks + gap_ticks)
+    run.move(there)
+    run.ticks(offset_ticks)
+    run.command(cmd.Stop())
+    run.ticks(gap_ticks)
+    run.move(start)
+    run.ticks(300)
+    run.command(cmd.Stop())
+    run.ticks(600)
+    assert run.servo.mode != Mode.FAULT, run.servo.fault
