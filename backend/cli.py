@@ -303,6 +303,28 @@ def _bench_device(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_realtime(args: argparse.Namespace) -> int:
+    from backend.benchmarks.realtime import format_table, run_bench
+
+    if not 0.1 <= args.minutes <= 600:
+        raise _UsageError(f"--minutes must be 0.1..600, got {args.minutes:g}")
+    if not 0 <= args.hogs <= 64 or not 0 <= args.clients <= 200:
+        raise _UsageError("--hogs must be 0..64 and --clients 0..200")
+    result = run_bench(args.minutes, args.clients, args.hogs, args.lockstep_moves)
+    _print_json_or_table(result, args.json, format_table(result))
+    return 0
+
+
+def _latency(args: argparse.Namespace) -> int:
+    from backend.benchmarks.latency import format_table, run_latency
+
+    if not 2 <= args.seconds <= 3600:
+        raise _UsageError(f"--seconds must be 2..3600, got {args.seconds:g}")
+    result = run_latency(args.seconds)
+    _print_json_or_table(result, args.json, format_table(result))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="piezo-console", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -393,13 +415,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b_dev.set_defaults(run=_bench_device)
 
+    b_rt = bench_sub.add_parser(
+        "realtime", help="a board on its own clock, a busy host: faults, settle, horizon, stall"
+    )
+    b_rt.add_argument("--json", action="store_true", help="print one JSON object")
+    b_rt.add_argument("--minutes", type=float, default=10.0, help="run length (default 10)")
+    b_rt.add_argument("--clients", type=int, default=20, help="WebSocket clients (default 20)")
+    b_rt.add_argument("--hogs", type=int, default=2, help="CPU hogs beside it (default 2)")
+    b_rt.add_argument(
+        "--lockstep-moves",
+        type=int,
+        default=None,
+        help="moves of the lockstep run beside it (default: as many as the realtime run)",
+    )
+    b_rt.set_defaults(run=_bench_realtime)
+
     emu = sub.add_parser("emulator", help="serve the simulator as a controller board (TCP/pty)")
     emu.add_argument("--port", type=int, default=7700, help="TCP port (default 7700; 0: any)")
     emu.add_argument("--host", default="127.0.0.1", help="listen address (default loopback)")
     emu.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")
     timing = emu.add_mutually_exclusive_group()
     timing.add_argument(
-        "--lockstep", action="store_true", help="advance by each exchange's dt (default)"
+        "--lockstep", action="store_true", help="play the ticks each exchange asks for (default)"
     )
     timing.add_argument("--realtime", action="store_true", help="run on the wall clock")
     emu.add_argument("--serial", action="store_true", help="also serve a pty pair (serial line)")
@@ -415,6 +452,13 @@ def build_parser() -> argparse.ArgumentParser:
     emu.add_argument("--watchdog-ms", type=float, default=250.0, help="heartbeat timeout")
     emu.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     emu.set_defaults(run=_emulator)
+
+    lat = sub.add_parser(
+        "latency", help="how late this host wakes a 1 kHz loop; can it drive a realtime board"
+    )
+    lat.add_argument("--seconds", type=float, default=20.0, help="run length (default 20)")
+    lat.add_argument("--json", action="store_true", help="print one JSON object")
+    lat.set_defaults(run=_latency)
 
     ident = sub.add_parser("identify", help="identify the VCM parameters (paper Sec. VI.A)")
     ident.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")

@@ -1,5 +1,6 @@
 # The compose demo: the device emulator (the simulated stage behind a controller board's wire
-# protocol) and the console driving it over TCP, as two services of one image.
+# protocol, on its own clock as a real board is) and the console driving it over TCP, as two
+# services of one image.
 #
 #   docker compose -f docker/compose.yaml up        (or docker-compose, v1.29+)
 #
@@ -26,7 +27,11 @@ services:
       - emulator
       - --host=127.0.0.1
       - --port=${PIEZO_EMULATOR_PORT:-7700}
-      - --lockstep
+      - --realtime
+    # A board keeps its own clock: real-time priority and locked memory where the host allows.
+    cap_add: [SYS_NICE, IPC_LOCK]
+    ulimits:
+      memlock: -1
     healthcheck:
       test:
         - CMD
@@ -46,6 +51,10 @@ services:
       - --host=${PIEZO_CONSOLE_HOST:-127.0.0.1}
       - --port=${PIEZO_CONSOLE_PORT:-8000}
       - --data-dir=/data
+    # The control loop's process asks for SCHED_FIFO and locked memory (it starts without).
+    cap_add: [SYS_NICE, IPC_LOCK]
+    ulimits:
+      memlock: -1
     environment:
       PIEZO_CONSOLE_TOKEN: ${PIEZO_CONSOLE_TOKEN:-}
       PIEZO_CONSOLE_PORT: ${PIEZO_CONSOLE_PORT:-8000}

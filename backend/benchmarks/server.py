@@ -1,6 +1,7 @@
 """`piezo-console bench server`: the console under 20 WebSocket clients.
 
-Starts a real server process on loopback, measures its CPU with no clients, then connects the
+Starts a real server process on loopback, measures its CPU (with its control loop's process)
+with no clients, then connects the
 clients for the run and sends a move every half second. Figures: the control loop's lag behind
 the wall clock (median, 99th percentile) and overruns; samples lost per client (seq gaps);
 POST /move to first actuation (as the server measures it); the server's CPU per client load.
@@ -109,17 +110,28 @@ async def _drive(base: str, seconds: float, clients: int) -> dict[str, Any]:
     }
 
 
+def _loop_pid(base: str) -> int:
+    diag = httpx.get(f"http://{base}/api/v1/diagnostics", timeout=5.0).json()
+    return int(diag["loop_pid"])
+
+
 def run_bench(clients: int = 20, seconds: float = 60.0, idle_s: float = 10.0) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         proc, base = _start_server(Path(tmp))
         try:
             time.sleep(1.0)
-            c0, t0 = _cpu_s(proc.pid), time.monotonic()
+            # The server and its control loop's process: the console's whole cost.
+            pids = (proc.pid, _loop_pid(base))
+
+            def cpu() -> float:
+                return sum(_cpu_s(pid) for pid in pids)
+
+            c0, t0 = cpu(), time.monotonic()
             time.sleep(idle_s)
-            idle_cores = (_cpu_s(proc.pid) - c0) / (time.monotonic() - t0)
-            c1, t1 = _cpu_s(proc.pid), time.monotonic()
+            idle_cores = (cpu() - c0) / (time.monotonic() - t0)
+            c1, t1 = cpu(), time.monotonic()
             run = asyncio.run(_drive(base, seconds, clients))
-            busy_cores = (_cpu_s(proc.pid) - c1) / (time.monotonic() - t1)
+            busy_cores = (cpu() - c1) / (time.monotonic() - t1)
         finally:
             proc.terminate()
             proc.wait(10)

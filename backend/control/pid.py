@@ -153,5 +153,9 @@ class PidController:
     def cancel_pulse(self) -> None:
         """A PID fires no pulses."""
 
+    def replan(self, position_m: float, current_a: float) -> None:
+        if self.mode == Mode.ROUGH and self._profile is self._quintic:
+            self.set_target(self.target_m, position_m, current_a)
+
     def resync(self, current_a: float) -> None:
         self._forcing.reset(current_a * self._model.resistance_ohm)

@@ -21,6 +21,7 @@ from backend.control.profile import Profile, QuinticProfile, RampProfile, Triple
 
 BREAKAWAY, TRACKING = 0, 1
 HOLD_TICKS = 3  # predictions that keep this tick's drive: the plan's normal transport delay
+BLIND_THRUST_FRACTION = 0.8  # of kinetic friction: the most a blind breakaway prediction pushes
 # A table that has not broken away at this multiple of the static friction it was expected to
 # have is stuck (a jammed guide, a crash into something): the supervisor faults on it. Expected
 # means the larger of the model's and the learned value: the learned one can dip after a stop
@@ -116,6 +117,10 @@ class RoughMove:
         return self._profile.r if self._phase == TRACKING else self._start_m
 
     @property
+    def jog_velocity_m_s(self) -> float:
+        return self._jog_v
+
+    @property
     def direction(self) -> float:
         """+1 or -1: the way this move (or jog) goes."""
         return self._dir
@@ -187,9 +192,9 @@ class RoughMove:
         on its own clock plays them while the console is late). The first HOLD_TICKS keep this
         tick's drive (a plan reaches the board a tick or so after its reading, normally); then
         a servo on the coil model takes the current to the one the reference needs (its mass
-        times acceleration plus damping and friction; while breaking away, the thrust reached
-        so far). Open loop in position but bounded in force: a feedback correction replayed
-        blind for tens of ms would throw the table (it did, by hundreds of um)."""
+        times acceleration plus damping and friction; while breaking away, a thrust below
+        kinetic friction). Open loop in position but bounded in force: a feedback correction
+        replayed blind for tens of ms would throw the table (it did, by hundreds of um)."""
         m = self._model
         limit = m.vcm_voltage_limit_v
         u0 = float(out[0])
@@ -220,7 +225,11 @@ class RoughMove:
                 if abs(prof.v) > 0.2 * m.stribeck_velocity_m_per_s:
                     force += (1.0 if prof.v > 0.0 else -1.0) * m.stribeck(abs(prof.v))
             else:
-                force = self._dir * self._force_n
+                # Breaking away, the thrust played blind stays below kinetic friction: a table
+                # that breaks away meanwhile must stop by itself, not run on at the breakaway
+                # thrust (it ran 250 um in a 30 ms stall).
+                kinetic = self._static_n * m.coulomb_friction_n / m.static_friction_n
+                force = self._dir * min(self._force_n, BLIND_THRUST_FRACTION * kinetic)
             wanted = force / kv
             v = r * wanted + km * speed + l_h * (wanted - current) / tau
             v = min(max(v, -limit), limit)

@@ -295,6 +295,17 @@ class SwitchingController:
             for k in range(1, count):
                 out[k] = self.vcm_voltage_v
 
+    def replan(self, position_m: float, current_a: float) -> None:
+        """The rough move's reference ran on while nobody steered (the console was late and the
+        board played the plan): plan it again from where the table is and how it moves."""
+        if self.mode != ROUGH:
+            return
+        if self._jogging:
+            self.jog(self._rough.jog_velocity_m_s, position_m, current_a)
+            return
+        final = self._final_m
+        self.set_target(final if not math.isnan(final) else self.target_m, position_m, current_a)
+
     def resync(self, current_a: float) -> None:
         """The last ticks' drive came from a plan the board played (the console was late), not
         from this tick's law: align the law's coil models with the current measured now."""

@@ -31,6 +31,9 @@ from backend.hardware.stage import KEEPALIVE_S, TICK_S, DrivePlan, Stage, StageF
 
 RTT_HISTORY = 1 << 17
 DEFAULT_HORIZON_TICKS = 50  # 50 ms of planned commands: beyond the worst host lateness seen
+# A realtime tick moves about 330 bytes (READINGS and EXCHANGE with their replies): 4 Mbaud
+# carries it in 0.8 ms. A USB CDC line (or the emulator's pty) ignores the figure.
+DEFAULT_BAUD = 4_000_000
 # The console's fault names (as the simulator's) onto the board's injectable faults.
 CONSOLE_FAULTS = {
     "sensor_dropout": pr.Fault.SENSOR_DROPOUT,
@@ -110,7 +113,8 @@ class TcpTransport(Transport):
 class SerialTransport(Transport):
     """A serial line via pyserial: a device path such as /dev/ttyUSB0 or /dev/pts/3."""
 
-    def __init__(self, path: str, baudrate: int = 2_000_000) -> None:
+    def __init__(self, path: str, baudrate: int = 0) -> None:
+        baudrate = baudrate or DEFAULT_BAUD
         self.path = path
         self.url = f"serial://{path}"
         self.baudrate = baudrate
@@ -170,8 +174,14 @@ def transport_for(url: str) -> Transport:
     if parsed.scheme == "serial":
         path = parsed.netloc + parsed.path
         if not path:
-            raise ValueError(f"{url}: expected serial:///dev/DEVICE")
-        return SerialTransport(path)
+            raise ValueError(f"{url}: expected serial:///dev/DEVICE[?baud=N]")
+        baud = DEFAULT_BAUD
+        if parsed.query:
+            key, _, value = parsed.query.partition("=")
+            if key != "baud" or not value.isdigit() or not 9600 <= int(value) <= 100_000_000:
+                raise ValueError(f"{url}: the only option is baud=N, 9600..100000000")
+            baud = int(value)
+        return SerialTransport(path, baud)
     raise ValueError(f"{url}: expected sim, tcp://HOST:PORT or serial:///dev/DEVICE")
 
 
@@ -233,21 +243,48 @@ class DeviceStage(Stage):
         self._state = pr.BoardState(0, 0.0, 0, 0, 0, 0, 0, 0, 0)
         self.last_refusal: str | None = None
         self._other_version_text: str | None = None
+        self.phase_s: float | None = None  # how far into its tick the board was, at READINGS
         try:
             transport.open()
         except OSError as exc:
             raise DeviceError(f"cannot reach the stage at {self.url}: {exc}") from None
         self._link_up = True
-        # A new session starts from rest: acknowledge what a previous session left latched.
+        # A new session starts from rest: say what a previous one left latched (a console that
+        # fell silent: the board's watchdog or horizon), then acknowledge it.
+        first = self._request(MsgType.READ_STATUS, b"")
+        self.found_latched = StageFault(first.status if first is not None else 0) & (
+            StageFault.COMMUNICATION | StageFault.HORIZON
+        )
         state = self._request(
             MsgType.CONTROL, pr.CONTROL_REQ.pack(pr.ControlOp.CLEAR_LATCHED, 0, 0)
         )
         if state is None:
-            message = self._version_problem() or self._detail or f"no reply from {self.url}"
+            refusal = f"the stage at {self.url} refused: {self.last_refusal}"
+            message = (
+                self._version_problem()
+                or (refusal if self.last_refusal else None)
+                or self._detail
+                or f"no reply from {self.url}"
+            )
             transport.close()
             raise DeviceError(message)
         self._realtime = bool(state.flags & pr.FLAG_REALTIME)
         self._board_dropped = state.pulses_dropped
+        if self._realtime:
+            # A resend must reach a board on its own clock before its plan runs out.
+            horizon_s = horizon_ticks * TICK_S
+            self.reply_timeout_s = min(reply_timeout_s, horizon_s / (tries + 1))
+
+    def found_text(self) -> str | None:
+        """What the board had latched when this session began, in words (None: nothing)."""
+        if not self.found_latched:
+            return None
+        what = []
+        if self.found_latched & StageFault.HORIZON:
+            what.append("played the last command of its plan and zeroed the drives")
+        if self.found_latched & StageFault.COMMUNICATION:
+            what.append("heard nothing for its watchdog time and zeroed the drives")
+        return f"the board at {self.url} had " + " and ".join(what)
 
     # --- the Stage interface -----------------------------------------------------------------
     @property
@@ -302,7 +339,7 @@ class DeviceStage(Stage):
         frame = pr.encode(MsgType.READINGS, seq, pr.READINGS_REQ.pack(self._have_tick))
         reply = self._transact(MsgType.READINGS, seq, frame)
         if reply is not None:
-            self._take(reply)
+            self.phase_s = self._take(reply).phase_us * 1e-6
 
     def advance(self) -> None:
         """The exchange: the packed plan out, the board's state and new readings back. In
@@ -438,6 +475,7 @@ class DeviceStage(Stage):
         stats["realtime"] = self._realtime
         stats["horizon_ticks"] = self.horizon_ticks
         stats["pulses_dropped"] = self.pulses_dropped
+        stats["board_phase_us"] = None if self.phase_s is None else round(self.phase_s * 1e6)
         if rtts.size:
             stats["rtt_median_ms"] = float(np.median(rtts)) * 1e3
             stats["rtt_p99_ms"] = float(np.percentile(rtts, 99)) * 1e3

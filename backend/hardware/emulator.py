@@ -29,7 +29,7 @@ from backend.hardware import protocol as pr
 from backend.hardware import rtsched
 from backend.hardware.protocol import Fault, MsgType
 from backend.hardware.stage import TICK_S, StageFault
-from sim import SimStage, StageParams
+from sim import SimStage, SimulatorStalled, StageParams
 
 MAX_LOCKSTEP_TICKS = 100
 DEFAULT_WATCHDOG_S = 0.25
@@ -53,6 +53,7 @@ DRIVES_OFF = (
     | StageFault.CURRENT_LIMIT
     | StageFault.COMMUNICATION
     | StageFault.HORIZON
+    | StageFault.SIMULATOR
 )
 
 
@@ -114,6 +115,9 @@ class Board:
         self._depth = np.full(RING, pr.DEPTH_NONE, dtype=np.uint8)
         self._status = np.zeros(RING, dtype=np.uint16)
         self._sub_s = 0.0  # physics already run within the current tick (a plan mid-tick)
+        self._plan_tick = 0  # the board's tick when the newest plan came
+        self._depth_now = pr.DEPTH_NONE  # the plan index the current tick is played with
+        self.horizon_trip: tuple[int, int, int] | None = None  # tick, last plan's tick, its end
         self._plan_start = 0
         self._plan_count = 0
         self._plan_v = np.zeros(pr.MAX_PLAN)
@@ -124,6 +128,7 @@ class Board:
         self._out_of_range = False
         self.sim.advance(0.0)  # load the compiled physics before the first frame
         self._sample()
+        self._begin_tick()
 
     # --- faults ------------------------------------------------------------------------------
     def inject(self, fault: Fault, value: float = 0.0) -> None:
@@ -176,7 +181,7 @@ class Board:
             self.counters.watchdog_trips += 1
         if self.realtime:
             if self._next_tick is None:
-                self._next_tick = now
+                self._next_tick = now + TICK_S  # the end of tick 0
             steps = 0
             while self._next_tick <= now and steps < 100:
                 self.play()
@@ -194,8 +199,20 @@ class Board:
         return deadline
 
     def play(self) -> None:
-        """One tick: the plan's command for it (or zero past the plan's end), a due pulse, the
-        physics for 1 ms, and the reading at its end."""
+        """The end of a tick: the physics for the rest of it on the command in force, the
+        reading at its end, and (on its own clock) the next tick begun on its planned command.
+        In lockstep the next exchange begins it, with the plan it brings."""
+        self._advance(TICK_S - self._sub_s)
+        self._sub_s = 0.0
+        self.tick += 1
+        self._depth[self.tick % RING] = self._depth_now
+        self._sample()
+        if self.realtime:
+            self._begin_tick()
+
+    def _begin_tick(self) -> None:
+        """The command for the current tick from the plan (or zero past its end), and a pulse
+        that is due. Called as a tick begins, and again when a plan comes during it."""
         tick = self.tick
         off = bool(self.status() & DRIVES_OFF)
         index = tick - self._plan_start
@@ -211,19 +228,27 @@ class Board:
                 if self._plan_v[self._plan_count - 1] != 0.0 or self._pulse is not None:
                     self.latched |= StageFault.HORIZON
                     self.counters.horizon_trips += 1
+                    end = self._plan_start + self._plan_count
+                    self.horizon_trip = (tick, self._plan_tick, end)
                 self._plan_count = 0
                 self._pulse = None
                 off = True
+        self._depth_now = depth
         if off:
             self._drives_off()
         else:
             self.sim.set_vcm_voltage(vcm)
             self._due_pulse(tick)
-        self.sim.advance(TICK_S - self._sub_s)
-        self._sub_s = 0.0
-        self.tick = tick + 1
-        self._depth[self.tick % RING] = depth
-        self._sample()
+
+    def _advance(self, duration_s: float) -> None:
+        """The physics; a stalled simulator is the board's own fault (drives off, latched)."""
+        if self.latched & StageFault.SIMULATOR:
+            return
+        try:
+            self.sim.advance(duration_s)
+        except SimulatorStalled:
+            self.latched |= StageFault.SIMULATOR
+            self.sim.set_vcm_voltage(0.0)
 
     def _due_pulse(self, tick: int) -> None:
         pulse = self._pulse
@@ -320,6 +345,7 @@ class Board:
             if self.realtime:
                 self._apply_now(now)
             else:
+                self._begin_tick()
                 for _ in range(plan.advance_ticks):
                     self.play()
             return plan.have_tick
@@ -349,17 +375,12 @@ class Board:
 
     def _apply_now(self, now: float) -> None:
         """A plan that came during a tick takes effect at once, as a DAC written on arrival
-        would: the physics runs to this instant on the old command, then on the new one."""
+        would: the physics runs to this instant on the command in force, then on the new one."""
         phase = self._phase_s(now)
         if phase > self._sub_s:
-            self.sim.advance(phase - self._sub_s)
+            self._advance(phase - self._sub_s)
             self._sub_s = phase
-        if self.status() & DRIVES_OFF:
-            return
-        index = self.tick - self._plan_start
-        if 0 <= index < self._plan_count:
-            self.sim.set_vcm_voltage(float(self._plan_v[index]))
-            self._due_pulse(self.tick)
+        self._begin_tick()
 
     def _install(self, plan: pr.Plan) -> None:
         if not all(math.isfinite(v) for v in (plan.pulse_amplitude_v, plan.pulse_width_s)):
@@ -368,6 +389,7 @@ class Board:
             return  # amplifiers off: commands ignored
         self._plan_start = plan.start
         self._plan_count = plan.length
+        self._plan_tick = self.tick
         np.divide(plan.vcm_counts, pr.VCM_COUNTS_PER_V, out=self._plan_v[: plan.length])
         if plan.pulse_id > self.last_pulse_id and plan.pulse_amplitude_v > 0.0:
             if not self.params.pzt_edge_s <= plan.pulse_width_s <= 1.0:
@@ -440,6 +462,15 @@ class EmulatorServer:
             while self.running:
                 now = time.monotonic()
                 board.poll(now)
+                if board.horizon_trip is not None:
+                    tick, came, end = board.horizon_trip
+                    board.horizon_trip = None
+                    print(
+                        f"piezo-console emulator: horizon ran out at tick {tick}: drives at zero "
+                        f"{tick - came} ms after the last plan came (it planned up to tick "
+                        f"{end - 1})",
+                        flush=True,
+                    )
                 deadline = board.next_deadline(now)
                 if self._pending:
                     deadline = min(deadline, *(p[0] for p in self._pending))

@@ -1,7 +1,8 @@
 """An axis's loop process as the server sees it: start it, talk to it, watch it, replace it.
 
-Commands go down a pipe from a sender thread (a request only queues them); Stop and E-STOP also
-ring doorbells in shared memory, which the loop reads at every tick. Events come up another pipe
+Commands go down a pipe, written by the request without ever blocking (a backlog waits for a
+flusher thread when the pipe is full); Stop and E-STOP also ring doorbells in shared memory,
+which the loop reads at every tick. Events come up another pipe
 to a pump thread. A watchdog thread looks at the loop's heartbeat every few milliseconds: a
 process that ended, a loop that has not ticked for HANG_S, or an E-STOP not taken within
 ESTOP_ACK_S is killed and replaced by a new process that starts latched in fault with the cause,
@@ -13,8 +14,10 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-import queue
+import os
+import pickle
 import signal
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -33,8 +36,61 @@ START_TIMEOUT_S = 60.0
 _CTX = mp.get_context("spawn")
 
 
+def _ending(pid: int | None) -> bool:
+    """The process has ended and is being torn down (a zombie), though not yet reaped."""
+    if pid is None:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            return f.read().rsplit(") ", 1)[1][:1] in ("Z", "X")
+    except (OSError, IndexError):
+        return False
+
+
 class LoopStartError(RuntimeError):
     """The loop process could not start its stage; the message is its reason."""
+
+
+class _Sender:
+    """Commands down the pipe, written at once by the caller without ever blocking (the lock
+    is held only for a non-blocking write): what does not fit waits in a backlog that a flusher
+    thread writes as the loop reads. The framing is multiprocessing's, read with recv()."""
+
+    def __init__(self, conn: Connection) -> None:
+        self._conn = conn
+        self._fd = conn.fileno()
+        os.set_blocking(self._fd, False)
+        self._lock = threading.Lock()
+        self._backlog = bytearray()
+
+    def send(self, command: object) -> None:
+        data = pickle.dumps(command, protocol=pickle.HIGHEST_PROTOCOL)
+        with self._lock:
+            self._backlog += struct.pack("!i", len(data))
+            self._backlog += data
+            self._write()
+
+    def flush(self) -> bool:
+        """Write what waits; True if anything still waits."""
+        with self._lock:
+            self._write()
+            return bool(self._backlog)
+
+    def _write(self) -> None:
+        buf = self._backlog
+        while buf:
+            try:
+                written = os.write(self._fd, buf)
+            except BlockingIOError:
+                return
+            except OSError:
+                buf.clear()  # the loop process is gone: the watchdog replaces it
+                return
+            del buf[:written]
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError):
+            self._conn.close()
 
 
 class LoopProcess:
@@ -51,9 +107,8 @@ class LoopProcess:
         self._on_event = on_event
         self._on_lost = on_lost
         self._restart_spec = restart_spec or (lambda s, reason: replace(s, fault=reason))
-        self._outgoing: queue.SimpleQueue[object] = queue.SimpleQueue()
         self._proc: Any = None
-        self._commands: Connection | None = None
+        self._commands: _Sender | None = None
         self._events: Connection | None = None
         self._ready = threading.Event()
         self._lock = threading.Lock()  # start/restart/close, never held by a request
@@ -73,7 +128,7 @@ class LoopProcess:
             raise LoopStartError(f"the control loop of axis {self.spec.axis} did not start")
         if self.ready is None:
             raise LoopStartError(self.failure or "the control loop ended at start")
-        for target, name in ((self._send_loop, "commands"), (self._watch, "loop-watchdog")):
+        for target, name in ((self._flush_loop, "commands"), (self._watch, "loop-watchdog")):
             t = threading.Thread(target=target, name=f"{name}-{self.spec.axis}", daemon=True)
             t.start()
             self._threads.append(t)
@@ -95,7 +150,7 @@ class LoopProcess:
         proc.start()
         commands_rx.close()
         events_tx.close()
-        self._proc, self._commands, self._events = proc, commands_tx, events_rx
+        self._proc, self._commands, self._events = proc, _Sender(commands_tx), events_rx
         pump = threading.Thread(
             target=self._pump, args=(events_rx,), name=f"events-{spec.axis}", daemon=True
         )
@@ -105,13 +160,16 @@ class LoopProcess:
         """Shutdown (drives to zero in the loop), then wait; kill if it does not end."""
         with self._lock:
             self._closing = True
-            self._outgoing.put(cmd.Shutdown())
+            self.send(cmd.Shutdown())
             proc = self._proc
             if proc is not None:
-                proc.join(timeout_s)
+                deadline = time.monotonic() + timeout_s
+                while proc.is_alive() and time.monotonic() < deadline:
+                    if self._commands is not None:
+                        self._commands.flush()
+                    proc.join(0.02)
                 if proc.is_alive():
                     self._kill()
-            self._outgoing.put(None)
 
     @property
     def alive(self) -> bool:
@@ -123,8 +181,10 @@ class LoopProcess:
 
     # --- talking -----------------------------------------------------------------------------
     def send(self, command: object) -> None:
-        """Queue a command for the loop (never blocks)."""
-        self._outgoing.put(command)
+        """A command for the loop, down its pipe at once (never blocks)."""
+        sender = self._commands
+        if sender is not None:
+            sender.send(command)
 
     def estop(self) -> None:
         """The doorbell first (read at every tick, no parsing), then the watchdog's deadline."""
@@ -134,18 +194,12 @@ class LoopProcess:
     def stop(self) -> None:
         self.shared.ring_stop()
 
-    def _send_loop(self) -> None:
-        while True:
-            item = self._outgoing.get()
-            if item is None:
-                return
-            conn = self._commands
-            if conn is None:
-                continue
-            try:
-                conn.send(item)
-            except (OSError, ValueError):
-                continue  # the process is gone: the watchdog replaces it
+    def _flush_loop(self) -> None:
+        """Whatever did not fit in the pipe at once, written as the loop drains it."""
+        while not self._closing:
+            sender = self._commands
+            waiting = sender.flush() if sender is not None else False
+            time.sleep(0.001 if waiting else 0.005)
 
     def _pump(self, conn: Connection) -> None:
         while True:
@@ -181,7 +235,8 @@ class LoopProcess:
 
     def _verdict(self, now: float) -> str | None:
         proc = self._proc
-        if proc is not None and not proc.is_alive():
+        if proc is not None and (not proc.is_alive() or _ending(proc.pid)):
+            proc.join(5.0)  # a process with locked memory takes a while to be torn down
             code = proc.exitcode
             if code is not None and code < 0:
                 with contextlib.suppress(ValueError):
@@ -223,8 +278,9 @@ class LoopProcess:
         if proc is not None and proc.is_alive():
             proc.kill()
             proc.join(5.0)
-        for conn in (self._commands, self._events):
-            if conn is not None:
-                with contextlib.suppress(OSError):
-                    conn.close()
+        if self._commands is not None:
+            self._commands.close()
+        if self._events is not None:
+            with contextlib.suppress(OSError):
+                self._events.close()
         self._commands = None

@@ -28,6 +28,7 @@ RECOVER_SPEED_M_S = 200e-6  # a reset beyond the sensor's range jogs back in thi
 RECOVER_S = 3.0  # and faults if the reading is not back in range this soon
 RECOVER_IN_RANGE_TICKS = 5  # readings in range before it halts
 IN_POSITION_SLACK = 1 + 1e-6  # "within 10 nm" whatever the float rounding
+REPLAN_M = 10e-6  # a rough move this far off its reference after a late host is planned again
 
 
 def um(metres: float) -> float:
@@ -367,10 +368,12 @@ class Servo:
                 ctrl.cancel_pulse()
             if fresh and self._catching_up:
                 ctrl.resync(r.coil_current_a)  # the board drove from the plan meanwhile
+                if abs(ctrl.reference_m - r.position_m) > REPLAN_M:
+                    ctrl.replan(r.position_m, r.coil_current_a)  # the reference ran on alone
             ctrl.tick(r.position_m, r.coil_current_a)
             if ctrl.pulse_amplitude_v > 0.0 and not fresh:
                 ctrl.cancel_pulse()  # decided on a reading whose moment has passed
-            self._supervise(r)
+            self._supervise(r, fresh)
         if fresh:
             self._catching_up = False
             self._send()
@@ -408,8 +411,10 @@ class Servo:
         self.stage.send(plan)
         plan.pulse_amplitude_v = 0.0  # a pulse goes out once: a resent plan carries none
 
-    def _supervise(self, r: StageReading) -> None:
-        """Mode, move progress, jog deadman and the motion checks, after the controller."""
+    def _supervise(self, r: StageReading, fresh: bool) -> None:
+        """Mode, move progress, jog deadman and the motion checks, after the controller. The
+        following error is not judged on readings of ticks nobody steered (the console late,
+        the board on its plan): the move is planned again from the first fresh one."""
         ctrl = self.controller
         cfg = self.config
         position = r.position_m
@@ -420,6 +425,7 @@ class Servo:
             self._move_start_m,
             r.time_s - self._move_start_s,
             self._move_id,
+            following=fresh,
         )
         if problem is not None:
             self._enter_fault(problem)

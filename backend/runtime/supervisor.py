@@ -107,6 +107,7 @@ class Supervisor:
         start_m: float,
         elapsed_s: float,
         move_id: str | None,
+        following: bool = True,
     ) -> str | None:
         """The controller's view of the motion: a stuck table, the following error, the move's
         timeout (stage time since the move began)."""
@@ -115,8 +116,8 @@ class Supervisor:
                 f"table stuck: no motion at {ctrl.breakaway_force_n:.1f} N of thrust, "
                 "twice the static friction expected"
             )
-        following = abs(ctrl.reference_m - position_m)
-        if ctrl.mode == Mode.ROUGH and following > config.following_error_m:
+        lag = abs(ctrl.reference_m - position_m)
+        if following and ctrl.mode == Mode.ROUGH and lag > config.following_error_m:
             limit = f"following error above {config.following_error_m * 1e6:g} um"
             moved_m = abs(position_m - start_m) if math.isfinite(start_m) else math.inf
             if moved_m < STUCK_TRAVEL_M:

@@ -38,6 +38,9 @@ from backend.runtime.shared import AxisShared, S
 _PR_SET_PDEATHSIG = 1
 MAX_ERRORS = 20  # consecutive tick errors before the process gives up (the server restarts it)
 STATS_PERIOD_S = 0.5
+PHASE_TARGET_S = 150e-6  # the console asks for readings this far into the board's tick
+PHASE_GAIN = 0.05
+PHASE_STEP_S = 20e-6
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,6 +124,18 @@ def _die_with_parent() -> None:
         pass  # not Linux: the closed pipe still ends the loop
 
 
+def _phase_correction(phase_s: float | None, tick_s: float) -> float:
+    """Lock the loop's deadlines to just after the board's tick starts: fresh readings in, the
+    plan back while the tick is young. A small step per exchange toward PHASE_TARGET_S."""
+    if phase_s is None:
+        return 0.0
+    error = phase_s - PHASE_TARGET_S
+    if error > 0.5 * tick_s:
+        error -= tick_s  # early for the next tick rather than late for this one
+    step = PHASE_GAIN * error
+    return -min(max(step, -PHASE_STEP_S), PHASE_STEP_S)
+
+
 class _Outbox:
     """Events to the server on the pipe, written without blocking by the loop's own thread:
     a second thread would hold the GIL at normal priority (an inversion that stalled the
@@ -172,17 +187,22 @@ def main(spec: LoopSpec, commands: Connection, events: Connection) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C goes to the server, which stops us
     outbox = _Outbox(events)
     shared = AxisShared.attach(spec.shared_path)
+    # Priority, locked memory and the collector first: locking takes a while, and a board on
+    # its own clock would run on unattended meanwhile if its link were open already.
+    sched = rtsched.make_realtime(spec.rt_priority)
     try:
         stage = build_stage(spec.stage)
     except Exception as exc:  # a stage that cannot be built or reached: say why and end
         outbox.put(Failed(str(exc) or repr(exc)))
         outbox.close()
         return
+    fault = spec.fault
+    found = getattr(stage, "found_text", lambda: None)()
+    if found and fault:
+        fault = f"{fault}; {found}"
     try:
-        servo = Servo(
-            stage, spec.config, NominalModel.reference(), shared.ring, outbox.put, spec.fault
-        )
-        _Clock(stage, servo, shared, commands, outbox, spec, running).run()
+        servo = Servo(stage, spec.config, NominalModel.reference(), shared.ring, outbox.put, fault)
+        _Clock(stage, servo, shared, commands, outbox, spec, running).run(sched)
     finally:
         stage.zero_drives()
         with contextlib.suppress(Exception):  # ending anyway: the board's watchdog covers it
@@ -216,10 +236,9 @@ class _Clock:
         self.errors = 0
         self.pid = os.getpid()
 
-    def run(self) -> None:
+    def run(self, sched: rtsched.Realtime) -> None:
         stage, servo, shared = self.stage, self.servo, self.shared
         stage.keepalive = lambda: shared.set_heartbeat(time.monotonic())
-        sched = rtsched.make_realtime(self.spec.rt_priority)
         url = getattr(stage, "url", "sim")
         self.outbox.put(
             Ready(
@@ -282,9 +301,11 @@ class _Clock:
                 next_stats = now + STATS_PERIOD_S
                 self.outbox.put(Stats(stage.link_stats()))
             k += 1
-            if realtime and lag > tick_s:
-                # A board keeps its own clock: skip the deadlines missed, do not rush them.
-                k = int((perf() - t0) / tick_s) + 1
+            if realtime:
+                t0 += _phase_correction(getattr(stage, "phase_s", None), tick_s)
+                if lag > tick_s:
+                    # A board keeps its own clock: skip the deadlines missed, do not rush them.
+                    k = int((perf() - t0) / tick_s) + 1
 
     def _inbox(self) -> bool:
         """The doorbells first, then the commands; False on Shutdown or a closed pipe."""

@@ -34,7 +34,7 @@ def test_lockstep_round_trips_advance_the_board_by_exactly_each_interval(
         assert reading.coil_current_a == pytest.approx(2.0 / 3.657, abs=0.01)  # V / R at rest
         stats = stage.link_stats()
         assert stats["missed"] == 0 and stats["retries"] == 0 and stats["crc_errors"] == 0
-        assert stats["replies"] == 501 and 0 < stats["rtt_median_ms"] < 50
+        assert stats["replies"] == 502 and 0 < stats["rtt_median_ms"] < 50  # 2 at connect
         assert stats["horizon_depths"] == {0: 500}  # each tick played the command sent for it
     finally:
         stage.close()

@@ -146,8 +146,9 @@ class Loopback(Transport):
 
 
 class BoardRun(_Run):
-    """The servo over DeviceStage to a realtime Board: the board plays a tick each ms, the
-    console exchanges after it unless `late(tick)` says the host is late then."""
+    """The servo over DeviceStage to a realtime Board on a simulated wall clock: the board ends
+    a tick each ms; the console exchanges `phase_s` into each tick (readings, then the plan,
+    applied at once) unless `late(tick)` says the host is late then."""
 
     def __init__(
         self,
@@ -156,6 +157,7 @@ class BoardRun(_Run):
         controller: str = "hybrid",
         late: Callable[[int], bool] = lambda _t: False,
         horizon_ticks: int = 50,
+        phase_s: float = 0.3e-3,
     ) -> None:
         self.board = Board(StageParams.reference(), seed=seed, realtime=True, watchdog_s=math.inf)
         self.board.sim = SimStage(StageParams.reference(), seed=seed, initial_position_m=start_m)
@@ -165,14 +167,17 @@ class BoardRun(_Run):
         self.stage = DeviceStage(self.transport, horizon_ticks=horizon_ticks)
         self.late = late
         self.tick = 0
+        self.phase_s = phase_s  # how far into each tick the console exchanges
+        self.board.poll(0.0)  # the board's clock starts
         super().__init__(self.stage, controller, 1 << 18)
 
     def ticks(self, n: int) -> None:
         stage, servo, readings = self.stage, self.servo, self.stage.readings
         for _ in range(n):
-            self.board.play()
             self.tick += 1
-            self.transport.now = self.tick * 1e-3
+            now = self.tick * 1e-3 + self.phase_s
+            self.board.poll(now)  # the ticks that ended by now, on the board's own clock
+            self.transport.now = now
             if self.late(self.tick):
                 continue
             stage.refresh()

@@ -1,0 +1,353 @@
+"""`piezo-console bench realtime`: the console driving a board on its own clock, on a busy host.
+
+As a user with a board would run it: `piezo-console emulator --realtime` and `piezo-console
+serve --stage tcp://...` as processes of their own, 20 WebSocket clients reading telemetry, the
+recorder on, and two CPU hogs beside them (as many as this machine has cores, by default). A
+move every 1.5 s to a seeded random target; each move's settle time and final error come from
+the console's own move records. The same moves then run with the emulator in lockstep (the
+board waiting for the console: what the tests and the simulated-time benchmarks do), and the
+two are printed side by side with the host's late-tick distribution and how often and how deep
+the board played its horizon of planned commands. Last, the console's loop process is frozen
+(SIGSTOP) for longer than the horizon in the middle of a move: the board must zero its drives
+within the horizon plus one tick, and the console must name the cause.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import queue
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import websockets
+
+PY = sys.executable
+READY = re.compile(r"ready on tcp://127\.0\.0\.1:(\d+)")
+ADDRESS = re.compile(r"console at http://127\.0\.0\.1:(\d+)/")
+HORIZON_LINE = re.compile(r"horizon ran out at tick (\d+): drives at zero (\d+) ms after")
+MOVE_PERIOD_S = 1.5
+SETTLE_LIMIT_S = 1.5
+TOLERANCE_NM = 10.0 * (1 + 1e-6)
+
+
+class _Process:
+    """A child process whose stdout lines are kept (and looked for) as they come."""
+
+    def __init__(self, args: list[str]) -> None:
+        self.proc = subprocess.Popen(
+            args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        )
+        self.lines: queue.SimpleQueue[str] = queue.SimpleQueue()
+        self.log: list[str] = []
+        threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.log.append(line)
+            self.lines.put(line)
+
+    def wait_for(self, pattern: re.Pattern[str], timeout_s: float) -> re.Match[str]:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise RuntimeError(f"not seen within {timeout_s} s: {pattern.pattern}: {self.log}")
+            try:
+                line = self.lines.get(timeout=left)
+            except queue.Empty:
+                continue
+            match = pattern.search(line)
+            if match:
+                return match
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def _hogs(count: int) -> list[subprocess.Popen[bytes]]:
+    return [subprocess.Popen([PY, "-c", "while True: pass"]) for _ in range(count)]
+
+
+async def _reader(url: str, stop: asyncio.Event, out: dict[str, int]) -> None:
+    last = None
+    out.update(samples=0, lost=0)
+    async with websockets.connect(url, max_size=None) as ws:
+        while not stop.is_set():
+            try:
+                text = await asyncio.wait_for(ws.recv(), 1.0)
+            except TimeoutError:
+                continue
+            for s in json.loads(text).get("samples", ()):
+                if last is not None and s["seq"] != last + 1:
+                    out["lost"] += s["seq"] - last - 1
+                last = s["seq"]
+                out["samples"] += 1
+
+
+def _readers(base: str, clients: int, stop: threading.Event) -> tuple[threading.Thread, list]:
+    results: list[dict[str, int]] = [{} for _ in range(clients)]
+
+    def run() -> None:
+        async def main() -> None:
+            done = asyncio.Event()
+            tasks = [
+                asyncio.create_task(_reader(f"ws://{base}/api/v1/ws/telemetry", done, r))
+                for r in results
+            ]
+            while not stop.is_set():
+                await asyncio.sleep(0.1)
+            done.set()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+        asyncio.run(main())
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread, results
+
+
+def _moves(http: httpx.Client, targets: list[float]) -> dict[str, Any]:
+    """A move every 1.5 s; each record as the console reports it. After a fault: reset."""
+    records: list[dict[str, Any]] = []
+    faults: list[str] = []
+    ids: list[str] = []
+    t0 = time.monotonic()
+    for k, target in enumerate(targets):
+        due = t0 + k * MOVE_PERIOD_S
+        time.sleep(max(0.0, due - time.monotonic()))
+        state = http.get("/state").json()
+        if state["mode"] in ("fault", "estop"):
+            faults.append(str(state["fault"]))
+            http.post("/reset")
+            time.sleep(0.2)
+        r = http.post("/move", json={"target_um": target})
+        ids.append(r.json()["move_id"] if r.status_code == 202 else "")
+    time.sleep(MOVE_PERIOD_S + 0.5)
+    state = http.get("/state").json()
+    if state["mode"] in ("fault", "estop"):
+        faults.append(str(state["fault"]))
+    for move_id in ids:
+        if not move_id:
+            records.append({"status": "refused", "metrics": None})
+            continue
+        for _ in range(50):
+            record = http.get(f"/moves/{move_id}").json()
+            if record["status"] not in ("queued", "moving") and record["metrics"] is not None:
+                break
+            if record["status"] not in ("queued", "moving", "settled"):
+                break
+            time.sleep(0.05)
+        records.append(record)
+    settle = []
+    settled = 0
+    for record in records:
+        m = record.get("metrics") or {}
+        s = m.get("settle_s")
+        error = m.get("final_error_nm")
+        if (
+            s is not None
+            and s <= SETTLE_LIMIT_S
+            and error is not None
+            and abs(error) <= TOLERANCE_NM
+        ):
+            settled += 1
+            settle.append(s)
+    arr = np.array(settle) if settle else np.array([np.nan])
+    return {
+        "moves": len(targets),
+        "settled_within_1_5_s": settled,
+        "settled_share": settled / max(len(targets), 1),
+        "settle_p50_s": float(np.nanmedian(arr)),
+        "settle_p95_s": float(np.nanpercentile(arr, 95)),
+        "faults": len(faults),
+        "fault_reasons": faults[:20],
+    }
+
+
+def _stall(http: httpx.Client, emulator: _Process, freeze_s: float) -> dict[str, Any]:
+    """Freeze the loop process mid-move for longer than the horizon; what the board did."""
+    http.post("/reset")
+    r = http.post("/move", json={"target_um": 50.0})
+    time.sleep(1.0)
+    http.post("/move", json={"target_um": 450.0})
+    time.sleep(0.05)  # in the rough move, driving
+    pid = int(http.get("/diagnostics").json()["loop_pid"])
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(freeze_s)
+    with contextlib.suppress(ProcessLookupError):  # the console's watchdog killed it: hung
+        os.kill(pid, signal.SIGCONT)
+    match = emulator.wait_for(HORIZON_LINE, 5.0)
+    deadline = time.monotonic() + 60.0
+    while time.monotonic() < deadline:  # the loop back (a new one, if it was replaced)
+        diag = http.get("/diagnostics").json()
+        state = http.get("/state").json()
+        if diag["loop_alive"] and state["mode"] == "fault" and diag["loop_lost"] is None:
+            break
+        if diag["loop_alive"] and diag["loop_pid"] != pid:
+            time.sleep(0.2)
+            state = http.get("/state").json()
+            break
+        time.sleep(0.05)
+    return {
+        "frozen_ms": freeze_s * 1e3,
+        "zeroed_after_ms": int(match.group(2)),
+        "fault": state["fault"],
+        "move_accepted": r.status_code == 202,
+    }
+
+
+def _run(
+    realtime: bool, targets: list[float], clients: int, hogs: int, tmp: Path, stall: bool
+) -> dict[str, Any]:
+    mode = "--realtime" if realtime else "--lockstep"
+    emulator = _Process([PY, "-m", "backend.cli", "emulator", "--port", "0", mode])
+    procs = [emulator]
+    hog_procs: list[subprocess.Popen[bytes]] = []
+    stop = threading.Event()
+    try:
+        port = int(emulator.wait_for(READY, 30.0).group(1))
+        data = tmp / ("rt" if realtime else "lock")
+        console = _Process(
+            [
+                PY,
+                "-m",
+                "backend.cli",
+                "serve",
+                "--port",
+                "0",
+                "--no-viser",
+                "--data-dir",
+                str(data),
+                "--stage",
+                f"tcp://127.0.0.1:{port}",
+            ]
+        )
+        procs.append(console)
+        base = f"127.0.0.1:{console.wait_for(ADDRESS, 60.0).group(1)}"
+        hog_procs = _hogs(hogs)
+        thread, readers = _readers(base, clients, stop)
+        with httpx.Client(base_url=f"http://{base}/api/v1", timeout=10.0) as http:
+            time.sleep(1.0)
+            result = _moves(http, targets)
+            diag = http.get("/diagnostics").json()
+            result["diagnostics"] = {
+                k: diag.get(k)
+                for k in (
+                    "lag_median_ms",
+                    "lag_p99_ms",
+                    "lag_p999_ms",
+                    "lag_max_ms",
+                    "overruns",
+                    "exchanges",
+                    "late_exchanges",
+                    "max_readings_per_exchange",
+                    "pulses_dropped",
+                    "loop_restarts",
+                    "realtime_text",
+                    "recorder_lost_samples",
+                )
+            }
+            link = diag.get("link") or {}
+            depths = {int(k): int(v) for k, v in (link.get("horizon_depths") or {}).items()}
+            played = sum(depths.values())
+            beyond = sum(v for k, v in depths.items() if k >= 3)
+            result["horizon"] = {
+                "ticks_played": played,
+                "ticks_beyond_3": beyond,
+                "share_beyond_3": beyond / played if played else 0.0,
+                "deepest": max(depths) if depths else 0,
+                "depths": depths,
+            }
+            stop.set()
+            thread.join(5.0)
+            result["ws_clients"] = clients
+            result["ws_samples_lost"] = sum(r.get("lost", 0) for r in readers)
+            if stall:
+                result["stall"] = _stall(http, emulator, 0.1)
+        return result
+    finally:
+        stop.set()
+        for hog in hog_procs:
+            hog.kill()
+            hog.wait()
+        for p in reversed(procs):
+            p.stop()
+
+
+def run_bench(
+    minutes: float, clients: int = 20, hogs: int | None = None, lockstep_moves: int | None = None
+) -> dict[str, Any]:
+    hogs = 2 if hogs is None else hogs
+    count = max(2, round(minutes * 60.0 / MOVE_PERIOD_S))
+    rng = np.random.default_rng(7)
+    targets = [float(v) for v in rng.uniform(20.0, 480.0, size=count)]
+    with tempfile.TemporaryDirectory() as tmp_dir:
+        tmp = Path(tmp_dir)
+        rt = _run(True, targets, clients, hogs, tmp, stall=True)
+        lock_targets = targets[: lockstep_moves or count]
+        lock = _run(False, lock_targets, clients, hogs, tmp, stall=False)
+    ratio = rt["settle_p50_s"] / lock["settle_p50_s"] if lock["settle_p50_s"] else float("nan")
+    return {
+        "minutes": minutes,
+        "hogs": hogs,
+        "realtime": rt,
+        "lockstep": lock,
+        "settle_p50_ratio": ratio,
+    }
+
+
+def format_table(r: dict[str, Any]) -> str:
+    rt, lock = r["realtime"], r["lockstep"]
+    d = rt["diagnostics"]
+    h = rt["horizon"]
+    st = rt.get("stall", {})
+    lines = [
+        f"emulator --realtime over TCP, {r['minutes']:g} min, a move every 1.5 s, "
+        f"{rt['ws_clients']} WebSocket clients, recorder on, {r['hogs']} CPU hogs:",
+        f"  {'':<12} {'moves':>6} {'faults':>7} {'settled<=1.5s':>14} {'p50':>8} {'p95':>8}",
+    ]
+    for name, x in (("realtime", rt), ("lockstep", lock)):
+        lines.append(
+            f"  {name:<12} {x['moves']:>6} {x['faults']:>7} {100 * x['settled_share']:>13.1f}% "
+            f"{x['settle_p50_s']:>7.3f}s {x['settle_p95_s']:>7.3f}s"
+        )
+    lines += [
+        f"  settle p50 realtime / lockstep: {r['settle_p50_ratio']:.3f}  [issue: within 1.2]",
+        f"  host lateness (loop process, {d['realtime_text']}): p50 {d['lag_median_ms']:.3f} ms, "
+        f"p99 {d['lag_p99_ms']:.3f}, p99.9 {d['lag_p999_ms']:.3f}, max {d['lag_max_ms']:.1f} ms",
+        f"  horizon: {h['ticks_beyond_3']} of {h['ticks_played']} ticks played from a prediction "
+        f"over 3 ticks old ({100 * h['share_beyond_3']:.3f}%), deepest {h['deepest']} ticks; "
+        f"{d['late_exchanges']} late exchanges, at most {d['max_readings_per_exchange']} "
+        f"readings in one; {d['pulses_dropped']} pulses dropped",
+        f"  WebSocket samples lost: {rt['ws_samples_lost']}; recorder lost samples: "
+        f"{d['recorder_lost_samples']}; loop restarts: {d['loop_restarts']}",
+    ]
+    if rt["fault_reasons"]:
+        lines.append(f"  faults: {rt['fault_reasons']}")
+    if st:
+        lines.append(
+            f"  stall: loop process frozen {st['frozen_ms']:.0f} ms mid-move: the board zeroed "
+            f"its drives {st['zeroed_after_ms']} ms after the last plan came "
+            "[issue: within the horizon + 1 tick]"
+        )
+        lines.append(f"  the console said: {st['fault']}")
+    return "\n".join(lines)

@@ -1,0 +1,202 @@
+"""The control loop in its own process, seen through the API: whatever happens to it (killed,
+hung, an e-stop it does not take) the drives end at zero, the fault is latched and names the
+cause, the state stays readable with valid values, and E-STOP and Reset work. And when the
+server itself dies, its loop process ends with the drives at zero."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import re
+import signal
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from websockets.sync.client import connect
+
+from tests.api.conftest import (
+    Server,
+    get_state,
+    move,
+    move_and_settle,
+    wait_for_state,
+)
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _assert_valid(state: dict[str, Any]) -> None:
+    """Every number finite or null, the mode one of the modes, JSON without NaN."""
+    json.dumps(state, allow_nan=False)
+    for key, value in state.items():
+        if isinstance(value, float):
+            assert math.isfinite(value), (key, value)
+    assert state["mode"] in (
+        "idle",
+        "rough",
+        "precision",
+        "holding",
+        "jogging",
+        "stopping",
+        "fault",
+        "estop",
+    )
+
+
+def _loop_pid(client: httpx.Client) -> int:
+    return int(client.get("/diagnostics").json()["loop_pid"])
+
+
+def _telemetry_answers(server: Server) -> dict[str, Any]:
+    with connect(f"{server.ws_url}/api/v1/ws/telemetry", open_timeout=10) as ws:
+        message = json.loads(ws.recv(timeout=5.0))
+    assert message["samples"], message
+    return message["samples"][-1]  # type: ignore[no-any-return]
+
+
+def _until_loop_back(client: httpx.Client, old_pid: int, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        diag = client.get("/diagnostics").json()
+        if diag["loop_alive"] and diag["loop_pid"] != old_pid:
+            return
+        assert time.monotonic() < deadline, f"no new loop process: {diag}"
+        time.sleep(0.05)
+
+
+def test_a_killed_loop_process_is_a_latched_fault_and_reset_brings_control_back(
+    server: Server,
+) -> None:
+    with server.client() as client:
+        move_and_settle(client, target_um=120.0)
+        pid = _loop_pid(client)
+        moving = move(client, target_um=300.0)
+        time.sleep(0.05)
+        os.kill(pid, signal.SIGKILL)
+        state = wait_for_state(client, lambda s: s["mode"] == "fault", 5.0, "in fault")
+        assert "killed by SIGKILL" in state["fault"], state
+        _assert_valid(state)
+        assert client.get("/health").status_code == 200
+        record = client.get(f"/moves/{moving}").json()
+        assert record["status"] == "failed" and "SIGKILL" in record["reason"], record
+        _until_loop_back(client, pid)
+        state = get_state(client)
+        _assert_valid(state)
+        assert state["mode"] == "fault" and "killed by SIGKILL" in state["fault"]
+        assert state["vcm_voltage_v"] == 0.0  # the new loop starts latched, drives at zero
+        assert _telemetry_answers(server)["mode"] == "fault"
+        refused = client.post("/move", json={"target_um": 200.0})
+        assert refused.status_code == 409 and "SIGKILL" in refused.json()["detail"]
+        assert client.post("/reset").status_code == 202
+        record = move_and_settle(client, target_um=200.0)
+        assert abs(record["metrics"]["final_error_nm"]) <= 10.0 + 1e-6
+
+
+def test_a_hung_loop_is_seen_within_a_fraction_of_a_second_and_replaced_latched(
+    server: Server,
+) -> None:
+    """SIGSTOP: the process is there, its loop does not tick (as when the integrator hung:
+    /health said ok, /diagnostics loop_alive, E-STOP did nothing)."""
+    with server.client() as client:
+        move_and_settle(client, target_um=150.0)
+        pid = _loop_pid(client)
+        os.kill(pid, signal.SIGSTOP)
+        stopped = time.monotonic()
+        try:
+            state = wait_for_state(client, lambda s: s["mode"] == "fault", 5.0, "in fault")
+        finally:
+            with contextlib.suppress(ProcessLookupError):  # killed by then, most likely
+                os.kill(pid, signal.SIGCONT)
+        assert time.monotonic() - stopped < 2.0
+        match = re.search(r"control loop stopped ticking: no exchange for (\d+) ms", state["fault"])
+        assert match, state
+        assert int(match.group(1)) < 500  # seen at 50 ms, give or take a busy machine
+        _assert_valid(state)
+        diag = client.get("/diagnostics").json()
+        assert diag["loop_lost"] and "stopped ticking" in diag["loop_lost"]
+        _until_loop_back(client, pid)
+        assert get_state(client)["mode"] == "fault"
+        assert client.post("/reset").status_code == 202
+        move_and_settle(client, target_um=160.0)
+
+
+def test_estop_works_when_the_loop_is_hung(server: Server) -> None:
+    with server.client() as client:
+        move_and_settle(client, target_um=150.0)
+        pid = _loop_pid(client)
+        move(client, target_um=400.0)
+        time.sleep(0.03)
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            assert client.post("/estop").status_code == 202
+            state = wait_for_state(
+                client, lambda s: s["mode"] in ("fault", "estop"), 5.0, "latched"
+            )
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+        assert "e-stop" in state["fault"] or "stopped ticking" in state["fault"], state
+        _until_loop_back(client, pid)
+        state = get_state(client)
+        assert state["mode"] in ("fault", "estop") and state["vcm_voltage_v"] == 0.0
+        assert client.post("/reset").status_code == 202
+        wait_for_state(client, lambda s: s["mode"] == "idle", 5.0, "idle")
+
+
+def test_the_state_is_valid_in_every_mode(server: Server) -> None:
+    with server.client() as client:
+        seen = set()
+        _assert_valid(get_state(client))
+        moving = move(client, target_um=300.0)
+        for _ in range(200):
+            state = get_state(client)
+            _assert_valid(state)
+            seen.add(state["mode"])
+            time.sleep(0.002)
+        client.post("/estop")
+        state = wait_for_state(client, lambda s: s["mode"] == "estop", 2.0, "estop")
+        _assert_valid(state)
+        assert state["error_nm"] is None and state["target_um"] is None  # no stale target
+        assert client.get(f"/moves/{moving}").json()["status"] in ("failed", "settled")
+        client.post("/reset")
+        client.post("/sim/faults", json={"fault": "sensor_dropout"})
+        state = wait_for_state(client, lambda s: s["mode"] == "fault", 2.0, "fault")
+        _assert_valid(state)
+        assert state["position_um"] is None and state["error_nm"] is None
+        assert _telemetry_answers(server)["position_um"] is None
+        client.delete("/sim/faults")
+        assert client.post("/reset").status_code == 202
+        assert {"rough", "precision", "holding"} & seen
+
+
+def test_when_the_server_dies_its_loop_process_ends(
+    start_server: Callable[..., Server], tmp_path: Path
+) -> None:
+    server = start_server(tmp_path)
+    with server.client() as client:
+        move_and_settle(client, target_um=100.0)
+        pid = _loop_pid(client)
+        move(client, target_um=400.0)
+    server.kill()  # SIGKILL: no shutdown of its own
+    deadline = time.monotonic() + 5.0
+    while _alive(pid):
+        assert time.monotonic() < deadline, "the loop process outlived its server"
+        time.sleep(0.02)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie waiting for its reaper counts as gone.
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ", 1)[1][0] != "Z"
+    except (FileNotFoundError, IndexError):
+        return False
