@@ -376,3 +376,36 @@ def advance(
         # a corner (which skips those within eps) and this loop would disagree for ever.
         t = t_seg
     return t1
+
+
+@njit(cache=True, nogil=True)
+def advance_recorded(
+    x: NDArray[np.float64],
+    x_before: NDArray[np.float64],
+    work_before: NDArray[np.float64],
+    budget: float,
+    t0: float,
+    t1: float,
+    v_cmd: float,
+    knots_t: NDArray[np.float64],
+    knots_v: NDArray[np.float64],
+    n_knots: int,
+    p: NDArray[np.float64],
+    atol: NDArray[np.float64],
+    rtol: float,
+    work: NDArray[np.float64],
+    k: NDArray[np.float64],
+    phi: NDArray[np.float64],
+    gamma: NDArray[np.float64],
+    ab: NDArray[np.float64],
+    stats: NDArray[np.int64],
+) -> float:
+    """`advance` with a step budget, the state and work at entry copied out for a replay."""
+    for i in range(x.size):
+        x_before[i] = x[i]
+    for i in range(work.size):
+        work_before[i] = work[i]
+    work[W_BUDGET] = budget
+    return advance(
+        x, t0, t1, v_cmd, knots_t, knots_v, n_knots, p, atol, rtol, work, k, phi, gamma, ab, stats
+    )

@@ -8,6 +8,7 @@ against it in simulated time, as fast as the machine allows.
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -17,11 +18,10 @@ from sim.electronics import dac_bipolar, dac_unipolar, gap_sensor, quantize, req
 from sim.integrator import (
     DEFAULT_ATOL,
     DEFAULT_RTOL,
-    W_BUDGET,
     W_EVALS,
     W_REJECTS,
     W_STEPS,
-    advance,
+    advance_recorded,
     linear_propagators,
     new_work,
     pzt_voltage,
@@ -89,6 +89,7 @@ class SimStage:
         self._noise: list[float] = []
         self._noise_next = NOISE_BLOCK
         self._vcm_v = 0.0
+        self._vcm_asked = 0.0
         self._knots_t = np.zeros(4)
         self._knots_v = np.zeros(4)
         self._n_knots = 0
@@ -134,6 +135,8 @@ class SimStage:
     @property
     def pzt_voltage_v(self) -> float:
         """The PZT amplifier's output now."""
+        if not self.pulse_active:
+            return 0.0
         return float(pzt_voltage(self._t, self._knots_t, self._knots_v, self._n_knots))
 
     @property
@@ -152,10 +155,13 @@ class SimStage:
 
     def set_vcm_voltage(self, volts: float) -> float:
         """Command the VCM amplifier (held until changed). Returns the voltage the DAC produced."""
+        if volts == self._vcm_asked and type(volts) is float:  # held: nothing to convert again
+            return self._vcm_v
         volts = require_finite("volts", volts)
         p = self.params
         dac_v = dac_bipolar(volts / p.vcm_amplifier_gain, p.vcm_dac_range_v, p.dac_bits)
         self._vcm_v = dac_v * p.vcm_amplifier_gain
+        self._vcm_asked = volts
         return self._vcm_v
 
     def fire_pzt_pulse(self, amplitude_v: float, width_s: float) -> float:
@@ -201,15 +207,16 @@ class SimStage:
 
         Raises SimulatorStalled if the integrator cannot get there within its step budget; the
         stage is then left at the time it reached."""
-        duration_s = require_finite("duration_s", duration_s)
-        if duration_s < 0.0:
-            raise ValueError(f"duration_s must be >= 0, got {duration_s!r}")
+        if type(duration_s) is not float or not 0.0 <= duration_s < math.inf:
+            duration_s = require_finite("duration_s", duration_s)
+            if duration_s < 0.0:
+                raise ValueError(f"duration_s must be >= 0, got {duration_s!r}")
         t1 = self._t + duration_s
-        np.copyto(self._x_before, self._x)
-        np.copyto(self._work_before, self._work)
-        self._work[W_BUDGET] = STEP_BUDGET_MIN + self.step_budget_per_s * duration_s
-        reached = advance(
+        reached = advance_recorded(
             self._x,
+            self._x_before,
+            self._work_before,
+            STEP_BUDGET_MIN + self.step_budget_per_s * duration_s,
             self._t,
             t1,
             self._vcm_v,
@@ -264,6 +271,7 @@ class SimStage:
         stage._x[:] = replay["state"]
         stage._t = float(replay["time_s"])
         stage._vcm_v = float(replay["vcm_voltage_v"])
+        stage._vcm_asked = math.nan  # the next command is converted afresh
         stage._knots_t[:] = replay["knots_t"]
         stage._knots_v[:] = replay["knots_v"]
         stage._n_knots = int(replay["n_knots"])
@@ -276,11 +284,12 @@ class SimStage:
     def read(self) -> Reading:
         """The sensor and current monitor now."""
         p = self.params
+        x = self._x
         noise = p.sensor_noise_m * self._normal() if p.sensor_noise_m > 0.0 else 0.0
         position, out_of_range = gap_sensor(
-            float(self._x[X_TABLE]), noise, p.sensor_min_m, p.sensor_max_m, p.sensor_resolution_m
+            float(x[X_TABLE]), noise, p.sensor_min_m, p.sensor_max_m, p.sensor_resolution_m
         )
-        current = float(self._x[I_COIL])
+        current = float(x[I_COIL])
         if p.current_noise_a > 0.0:
             current += p.current_noise_a * self._normal()
         return Reading(self._t, position, quantize(current, p.current_resolution_a), out_of_range)

@@ -20,6 +20,12 @@ INJECTABLE = {
 }
 
 
+_OUT_OF_RANGE = int(StageFault.SENSOR_OUT_OF_RANGE)
+_MISSING = int(StageFault.SENSOR_MISSING)
+_SIMULATOR = int(StageFault.SIMULATOR)
+_PZT_DRIVER = int(StageFault.PZT_DRIVER)
+
+
 class PlantError(ValueError):
     """A plant parameter file that cannot be used; the message names the key and the rule."""
 
@@ -58,7 +64,7 @@ class SimulatedStage(Stage):
         self.params = params or StageParams.reference()
         self._seed = seed
         self._sim = self._new_sim(initial_position_m, start_time_s)
-        self._injected = StageFault.NONE
+        self._injected = 0  # StageFault bits
         self._fresh = True  # the reading at the start is waiting to be collected
         self._stalled: str | None = None
         self.stall_replay: dict[str, Any] | None = None  # taken by whoever writes it out
@@ -83,20 +89,21 @@ class SimulatedStage(Stage):
         if not self._fresh:
             return 0
         self._fresh = False
-        r = self._sim.read()
+        sim = self._sim
+        r = sim.read()
         faults = self._injected
         if r.out_of_range:
-            faults |= StageFault.SENSOR_OUT_OF_RANGE
+            faults |= _OUT_OF_RANGE
         if self._stalled is not None:
-            faults |= StageFault.SIMULATOR
+            faults |= _SIMULATOR
         reading = self.readings[0]
         reading.time_s = r.time_s
-        reading.position_m = math.nan if faults & StageFault.SENSOR_MISSING else r.position_m
+        reading.position_m = math.nan if faults & _MISSING else r.position_m
         reading.coil_current_a = r.coil_current_a
-        reading.vcm_voltage_v = self._sim.vcm_voltage_v
-        reading.pzt_voltage_v = self._sim.pzt_voltage_v
-        reading.faults = int(faults)
-        reading.true_position_m = self._sim.true_position_m
+        reading.vcm_voltage_v = sim.vcm_voltage_v
+        reading.pzt_voltage_v = sim.pzt_voltage_v
+        reading.faults = faults
+        reading.true_position_m = sim.true_position_m
         return 1
 
     def send(self, plan: DrivePlan) -> None:
@@ -105,7 +112,7 @@ class SimulatedStage(Stage):
         if (
             plan.pulse_amplitude_v > 0.0
             and not sim.pulse_active
-            and not self._injected & StageFault.PZT_DRIVER
+            and not self._injected & _PZT_DRIVER
         ):
             sim.fire_pzt_pulse(plan.pulse_amplitude_v, plan.pulse_width_s)
 
@@ -157,10 +164,10 @@ class SimulatedStage(Stage):
         """Make the stage report a fault from now on (until clear_faults)."""
         if fault not in INJECTABLE:
             raise ValueError(f"fault must be one of {', '.join(INJECTABLE)}, got {fault!r}")
-        self._injected |= INJECTABLE[fault]
+        self._injected |= int(INJECTABLE[fault])
 
     def clear_faults(self) -> None:
-        self._injected = StageFault.NONE
+        self._injected = 0
 
     def scale_friction(self, factor: float) -> None:
         """Scale the table's dry friction in the running simulation (1.0: nominal): a stuck or

@@ -29,6 +29,9 @@ RECOVER_S = 3.0  # and faults if the reading is not back in range this soon
 RECOVER_IN_RANGE_TICKS = 5  # readings in range before it halts
 IN_POSITION_SLACK = 1 + 1e-6  # "within 10 nm" whatever the float rounding
 REPLAN_M = 10e-6  # a rough move this far off its reference after a late host is planned again
+_LATCHED = frozenset((Mode.FAULT, Mode.ESTOP))
+_CODE = {m: m.code for m in Mode}
+_OUT_OF_RANGE = int(StageFault.SENSOR_OUT_OF_RANGE)
 
 
 def um(metres: float) -> float:
@@ -57,6 +60,7 @@ class Servo:
         gap_limit = max(stage.horizon_ticks, 3) * self.tick_s
         self.supervisor = Supervisor(self.tick_s, gap_limit)
         self.plan = DrivePlan()
+        self._horizon = stage.horizon_ticks
         self.mode = Mode.FAULT if fault else Mode.IDLE
         self._fault: str | None = fault
         self.fault_changed = True  # for the snapshot writer: the text to publish again
@@ -340,25 +344,31 @@ class Servo:
     def tick(self, r: StageReading, fresh: bool = True) -> None:
         """One sample of the stage. `fresh`: the newest reading of this exchange (the commands
         of older ones were played from the last plan already)."""
-        self.observe(r)
+        self.time_s = r.time_s
+        self.position_m = r.position_m
+        self.current_a = r.coil_current_a
+        self.vcm_voltage_v = r.vcm_voltage_v
+        self.pzt_voltage_v = r.pzt_voltage_v
+        faults = self.faults = r.faults
         self._batch += 1
         if not fresh:
             self._catching_up = True
         if self._reset_cmd is not None and r.time_s > self._reset_after_s:
             self._resolve_reset(r)
-        faults = r.faults
         if self._recovering:
-            faults &= ~StageFault.SENSOR_OUT_OF_RANGE  # that is what the recovery is for
-        mode = self.mode
-        if faults and not mode.latched:
+            faults &= ~_OUT_OF_RANGE  # that is what the recovery is for
+        if faults and self.mode not in _LATCHED:
             detail = self.stage.fault_detail()
             reason = f"stage fault: {StageFault(faults).describe()}"
             self._enter_fault(f"{reason} ({detail})" if detail else reason)
-        active = self.mode != Mode.IDLE and not self.mode.latched
-        problem = self.supervisor.check_reading(r, self.config, active)
+        mode = self.mode
+        active = mode is not Mode.IDLE and mode not in _LATCHED
+        supervisor = self.supervisor
+        problem = supervisor.check_reading(r, self.config, active)
         if fresh:
-            problem = self.supervisor.check_batch(self._batch, active) or problem
-            self._batch = 0
+            batch, self._batch = self._batch, 0
+            if batch > 1 or supervisor.late_streak:
+                problem = supervisor.check_batch(batch, active) or problem
         if problem is not None and active:
             self._enter_fault(problem)
         ctrl = self.controller
@@ -378,7 +388,9 @@ class Servo:
             self._catching_up = False
             self._send()
         controlled = self._drives_live
-        target = self.target_m if math.isfinite(self.target_m) else r.position_m
+        target = self.target_m
+        if math.isnan(target):  # no target: the reading instead
+            target = r.position_m
         self.ring.append(
             r.time_s,
             target * 1e6,
@@ -387,7 +399,7 @@ class Servo:
             r.vcm_voltage_v,
             r.pzt_voltage_v,
             r.coil_current_a,
-            self.mode.code,
+            _CODE[self.mode],
             ctrl.u_eq_v if controlled else 0.0,
             ctrl.delta_u_v if controlled else 0.0,
         )
@@ -398,12 +410,12 @@ class Servo:
 
     def _send(self) -> None:
         plan = self.plan
+        count = self._horizon
         if not self._drives_live:
-            plan.zero(self.stage.horizon_ticks)
+            plan.zero(count)
             self.stage.send(plan)
             return
         ctrl = self.controller
-        count = self.stage.horizon_ticks
         ctrl.predict(plan.vcm_v, count)
         plan.count = count
         plan.pulse_amplitude_v = ctrl.pulse_amplitude_v

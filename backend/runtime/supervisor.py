@@ -53,6 +53,10 @@ class Supervisor:
         self._stale = 0.0
         self._late_streak = 0
 
+    @property
+    def late_streak(self) -> int:
+        return self._late_streak
+
     def check_batch(self, readings: int, active: bool) -> str | None:
         """The number of readings the last exchange brought (1: on time)."""
         self._late_streak = self._late_streak + 1 if readings > LATE_BATCH else 0

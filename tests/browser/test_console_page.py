@@ -10,6 +10,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 from numpy.typing import NDArray
@@ -166,6 +167,25 @@ def test_estop_zeroes_the_drives_refuses_moves_until_reset(console: Console) -> 
     console.wait_mode("idle", timeout_s=5.0)
     expect(message).to_have_text("")
     console.screenshot("reset")
+
+
+def test_a_reset_the_stage_refuses_says_why_on_the_page(console: Console) -> None:
+    """The fault's cause still there: Reset is refused (409) with the reason, shown beside the
+    controls, and the mode stays fault; with the cause gone, Reset clears it."""
+    console.wait_live()
+    api = f"{console.server.url}api/v1"
+    assert httpx.post(f"{api}/sim/faults", json={"fault": "amplifier_overload"}).status_code == 202
+    console.wait_mode("fault", timeout_s=5.0)
+    console.testid("reset-button").click()
+    message = console.testid("message")
+    expect(message).to_contain_text("reset refused: the stage still reports amplifier overload")
+    for s in samples(console, 0.5):
+        assert s["mode-readout"] == "fault", s
+    console.screenshot("reset-refused")
+    assert httpx.delete(f"{api}/sim/faults").status_code == 200
+    console.testid("reset-button").click()
+    console.wait_mode("idle", timeout_s=5.0)
+    expect(message).to_have_text("")
 
 
 # --- 6 -------------------------------------------------------------------------------------------
