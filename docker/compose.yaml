@@ -30,8 +30,6 @@ services:
       - --realtime
     # A board keeps its own clock: real-time priority and locked memory where the host allows.
     cap_add: [SYS_NICE, IPC_LOCK]
-    ulimits:
-      memlock: -1
     healthcheck:
       test:
         - CMD
@@ -53,8 +51,6 @@ services:
       - --data-dir=/data
     # The control loop's process asks for SCHED_FIFO and locked memory (it starts without).
     cap_add: [SYS_NICE, IPC_LOCK]
-    ulimits:
-      memlock: -1
     environment:
       PIEZO_CONSOLE_TOKEN: ${PIEZO_CONSOLE_TOKEN:-}
       PIEZO_CONSOLE_PORT: ${PIEZO_CONSOLE_PORT:-8000}
