@@ -421,6 +421,7 @@ class _Peer:
         self.sock = sock
         self.decoder = pr.StreamDecoder()
         self.last: tuple[int, int, bytes] | None = None  # (type, seq, reply) for repeats
+        self.gone = False  # the console closed or reset the connection under a reply
 
     def send(self, data: bytes) -> None:
         try:
@@ -430,6 +431,8 @@ class _Peer:
                 os.write(self.fd, data)
         except BlockingIOError:
             pass  # nobody reads the serial line: the frame is lost, as on a wire
+        except OSError:
+            self.gone = self.sock is not None  # reset or broken: that connection only ends
 
 
 class EmulatorServer:
@@ -479,9 +482,11 @@ class EmulatorServer:
                 for fd in ready:
                     if fd == self.listener.fileno():
                         self._accept()
-                    else:
+                    elif fd in self._peers:
                         self._receive(self._peers[fd])
                 self._flush_pending(time.monotonic())
+                for peer in [p for p in self._peers.values() if p.gone]:
+                    self._drop_peer(peer)
         finally:
             self.close()
 
@@ -512,7 +517,7 @@ class EmulatorServer:
             return
         peer.decoder.feed(data)
         board = self.board
-        while True:
+        while not peer.gone:
             try:
                 frame = peer.decoder.next()
             except pr.ProtocolError as exc:

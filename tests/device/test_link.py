@@ -240,3 +240,25 @@ def test_a_realtime_board_keeps_its_own_clock_and_sends_every_reading_it_took(
         assert stage.readings[0].faults == StageFault.NONE
     finally:
         stage.close()
+
+
+def test_a_console_that_vanishes_mid_conversation_leaves_the_board_serving(
+    start_emulator: Callable[..., Emulator],
+) -> None:
+    """A connection reset while the board still has replies for it (a console killed between
+    request and reply) ends that connection only: the board goes on serving the next one."""
+    emulator = start_emulator("--lockstep")
+    linger = (1).to_bytes(4, "little") + (0).to_bytes(4, "little")  # close with a reset
+    for attempt in range(30):
+        sock, _ = _raw(emulator.port)
+        burst = b"".join(
+            pr.encode(pr.MsgType.READ_STATUS, attempt * 1000 + i) for i in range(200)
+        )
+        sock.sendall(burst)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, linger)
+        sock.close()
+    assert emulator.proc.poll() is None, emulator.stop()
+    sock, dec = _raw(emulator.port)
+    with sock:
+        state, _ = _ask(sock, dec, pr.MsgType.READ_STATUS, 1)
+        assert state.status == 0
