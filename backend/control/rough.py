@@ -28,6 +28,15 @@ BLIND_THRUST_FRACTION = 0.8  # of kinetic friction: the most a blind breakaway p
 # in mid-slip, and a stall judged on it faulted a table that was breaking away normally (the
 # "table stuck" faults seen on busy machines, where stops land at other phases of a move).
 STALL_FACTOR = 2.0
+# The reference must stay within reach. A table that sticks again mid-move (stick-slip at the
+# start of tracking) while its reference runs on breaks away again from where it stopped; a
+# moving table this far from its reference gets a new one from where it is and how it moves.
+# Else it lurches after a reference far ahead and the tracking law, catching up, arrives too
+# fast to brake: a move of 80 -> 450 um right after a short one ran past 490 um (the sensor's
+# end) at 11 mm/s for 7 of 60 noise seeds.
+RESTICK_LAG_M = 20e-6
+STUCK_SPEED_M_S = 0.1e-3
+REPLAN_LAG_M = 20e-6
 
 
 @dataclass(frozen=True, slots=True)
@@ -153,12 +162,12 @@ class RoughMove:
         self._start_m = position_m
         self._dir = 1.0 if target_m >= position_m else -1.0
         self._forcing.reset(current_a * self._model.resistance_ohm)
+        self._static_n = static_friction_n
         if self._dir * velocity_m_s > self._tune.breakaway_speed_m_s:
             self._track(position_m, velocity_m_s, current_a)
         else:
             self._phase = BREAKAWAY
             self._force_n = self._tune.breakaway_margin * static_friction_n
-            self._static_n = static_friction_n
 
     def _track(self, position_m: float, velocity_m_s: float, current_a: float) -> None:
         tune = self._tune
@@ -258,7 +267,22 @@ class RoughMove:
                 return min(max(v, -limit), limit)
         prof = self._profile
         prof.sample(self._t)
+        lag = self._dir * (prof.r - position_m)
+        replannable = prof is not self._triple  # the paper's reference is the paper's law
+        if replannable and lag > RESTICK_LAG_M and abs(velocity_m_s) < STUCK_SPEED_M_S:
+            self._break_away_again(position_m, current_a)
+            return self.update(position_m, velocity_m_s, acceleration_m_s2, current_a)
+        if replannable and abs(lag) > REPLAN_LAG_M:
+            self._track(position_m, velocity_m_s, current_a)
+            prof = self._profile
+            prof.sample(self._t)
         self._t += self._dt
         return self._ivsc.update(
             prof.r, prof.v, prof.a, prof.j, position_m, velocity_m_s, acceleration_m_s2
         )
+
+    def _break_away_again(self, position_m: float, current_a: float) -> None:
+        self._phase = BREAKAWAY
+        self._start_m = position_m
+        self._force_n = self._tune.breakaway_margin * self._static_n
+        self._forcing.reset(current_a * self._model.resistance_ohm)

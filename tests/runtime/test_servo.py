@@ -140,3 +140,24 @@ def test_stops_landing_anywhere_in_a_paper_move_never_read_as_a_stuck_table(
     run.command(cmd.Stop())
     run.ticks(600)
     assert run.servo.mode != Mode.FAULT, run.servo.fault
+
+
+@pytest.mark.parametrize("seed", [8, 14, 19, 22, 32, 34, 44, 0, 1])
+def test_a_long_move_right_after_a_short_one_stays_within_reach_of_its_reference(
+    seed: int,
+) -> None:
+    """80 -> 450 um just after 50 -> 80 um: the table sticks again at the start of tracking
+    while the reference runs on. It used to lurch after it at 11 mm/s and run past the sensor's
+    end (490 um) on these noise seeds; now it breaks away again from where it stuck, and every
+    move settles with the overshoot of any other."""
+    run = Lockstep(start_m=0.0, seed=seed)
+    run.settle(50e-6)
+    run.ticks(500)
+    run.settle(80e-6)
+    run.ticks(300)
+    first = run.ring.next_seq
+    ended = run.settle(450e-6, seconds=3.0)
+    assert ended.status == "settled", (ended, run.servo.fault)
+    _, cols = run.ring.read(first, run.ring.next_seq - first)
+    assert cols["true_position_um"].max() < 470.0
+    assert abs(run.servo.position_m - 450e-6) <= 10e-9 * (1 + 1e-6)
