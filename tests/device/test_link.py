@@ -251,9 +251,7 @@ def test_a_console_that_vanishes_mid_conversation_leaves_the_board_serving(
     linger = (1).to_bytes(4, "little") + (0).to_bytes(4, "little")  # close with a reset
     for attempt in range(30):
         sock, _ = _raw(emulator.port)
-        burst = b"".join(
-            pr.encode(pr.MsgType.READ_STATUS, attempt * 1000 + i) for i in range(200)
-        )
+        burst = b"".join(pr.encode(pr.MsgType.READ_STATUS, attempt * 1000 + i) for i in range(200))
         sock.sendall(burst)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, linger)
         sock.close()
