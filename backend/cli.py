@@ -167,6 +167,8 @@ def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from backend.api.app import Settings, create_app
+    from backend.api.hub import PING_INTERVAL_S, PING_TIMEOUT_S
+    from backend.api.wsinput import MAX_FRAME_BYTES
     from backend.runtime.loopproc import LoopStartError
     from backend.runtime.service import AxisSpec, ConsoleService
     from backend.runtime.worker import StageSpec
@@ -226,7 +228,9 @@ def _serve(args: argparse.Namespace) -> int:
         raise _UsageError(f"{where}: {exc}") from None
     sock.listen(128)
     port = sock.getsockname()[1]
-    app = create_app(Settings(token=token, viser=not args.no_viser), service)
+    app = create_app(
+        Settings(token=token, public_read=args.public_read, viser=not args.no_viser), service
+    )
     host = f"[{args.host}]" if family == socket.AF_INET6 else args.host
     ready = service.ready["x"]
     stage_text = ready.stage_url if args.stage != "sim" else "simulator"
@@ -246,7 +250,17 @@ def _serve(args: argparse.Namespace) -> int:
         f"piezo-console: axis x: control loop in process {ready.pid}, {ready.realtime_text}{board}",
         flush=True,
     )
-    config = uvicorn.Config(app, log_level="warning", lifespan="on", ws_ping_interval=20)
+    config = uvicorn.Config(
+        app,
+        log_level="warning",
+        lifespan="on",
+        # The keepalive bounds what a telemetry reader that does not acknowledge can have
+        # unread in its connection (backend.api.hub).
+        ws_ping_interval=PING_INTERVAL_S,
+        ws_ping_timeout=PING_TIMEOUT_S,
+        ws_max_size=MAX_FRAME_BYTES,  # a larger frame closes its socket with 1009
+        h11_max_incomplete_event_size=32 * 1024,
+    )
     # uvicorn shuts down cleanly on SIGTERM/SIGINT, then re-raises the signal against the
     # handlers it found; with these no-op handlers the clean shutdown ends in exit status 0.
     signal.signal(signal.SIGTERM, lambda *_: None)
@@ -357,6 +371,11 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--token", help="bearer token for state changes (or PIEZO_CONSOLE_TOKEN)")
     serve.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     serve.add_argument("--no-viser", action="store_true", help="no 3D scene server")
+    serve.add_argument(
+        "--public-read",
+        action="store_true",
+        help="with a token: let anyone read state, runs and telemetry (commands still need it)",
+    )
     serve.add_argument(
         "--horizon-ms",
         type=int,

@@ -11,22 +11,29 @@ raises a `ConsoleError` subclass whose message is the server's own text:
         metrics = console.move(target_um=250.0)         # waits until it settles
         print(metrics["settle_s"], metrics["final_error_nm"])
 
-The control lease belongs to a client id (the X-Client-Id header, "python-client" unless you
-give one): the first command takes it, and a command from anyone else gets `ConflictError`
-until it is released (closing the client does), taken over (`acquire(takeover=True)`) or idle
-for five minutes. Stop and e-stop need no lease.
+The control lease: the first command while nobody holds control takes it, and the server answers
+with a lease token that this client keeps and sends with every later command (`X-Lease-Token`);
+a command from anyone else gets `ConflictError` naming the holder, until the lease is released
+(closing the client does), taken over (`acquire(takeover=True)`, audited) or idle for five
+minutes. `client_id` is the name the page and the audit log show, not a credential. Anyone may
+stop and e-stop.
+
+Every call of the API is written once, in `_Calls`, as a generator of the requests and pauses it
+needs; the synchronous and the asyncio client differ only in how they carry those out.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import csv
 import io
 import json
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Awaitable, Callable, Generator, Iterator
+from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Self
+from typing import Any, Concatenate, Generic, ParamSpec, Self, TypeVar, overload
 
 import httpx
 import numpy as np
@@ -35,6 +42,7 @@ import websockets.sync.client
 
 API_PREFIX = "/api/v1"
 DEFAULT_CLIENT_ID = "python-client"
+LEASE_HEADER = "X-Lease-Token"
 POLL_S = 0.02
 # Move statuses the server reports; only "settled" is success.
 RUNNING = ("queued", "moving")
@@ -64,11 +72,12 @@ class ValidationError(ConsoleError):
 
 
 class ConflictError(ConsoleError):
-    """409: refused by state (fault, e-stop, another client holds the control lease)."""
+    """409: refused by state (fault, e-stop, another client holds the control lease, limits
+    that exclude where the stage is)."""
 
 
 class AuthError(ConsoleError):
-    """401: missing or wrong bearer token for a state-changing request."""
+    """401: missing or wrong bearer token."""
 
 
 class NotFoundError(ConsoleError):
@@ -133,31 +142,107 @@ def raise_for_response(response: httpx.Response) -> None:
     raise kinds.get(code, ConsoleError)(message, code)
 
 
-# --- shared pieces ----------------------------------------------------------------------------
-def _api_url(base_url: str) -> str:
-    base = base_url.rstrip("/")
-    return base if base.endswith(API_PREFIX) else base + API_PREFIX
+# --- what a call needs: requests and pauses ---------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class _Request:
+    method: str
+    path: str
+    body: dict[str, Any] | None = None
+    text: bool = False  # the answer's text instead of its JSON
 
 
-def _ws_url(api_url: str, path: str) -> str:
-    if api_url.startswith("https://"):
-        return "wss://" + api_url.removeprefix("https://") + path
-    return "ws://" + api_url.removeprefix("http://") + path
+@dataclass(frozen=True, slots=True)
+class _Pause:
+    seconds: float
 
 
-def _headers(token: str | None, client_id: str) -> dict[str, str]:
-    headers = {"X-Client-Id": client_id}
-    if token is not None:
-        headers["Authorization"] = f"Bearer {token}"
-    return headers
+_Step = _Request | _Pause
+T = TypeVar("T")
+P = ParamSpec("P")
+Steps = Generator[_Step, Any, T]
 
 
-def _body(body: dict[str, Any] | None) -> dict[str, Any]:
-    """The request's JSON. NaN and infinity are sent as written (httpx would refuse them) so
-    that the server, not the client, says why they are refused."""
-    if body is None:
-        return {}
-    return {"content": json.dumps(body), "headers": {"Content-Type": "application/json"}}
+class _Session:
+    """What one client keeps between requests: its address, name, and the lease token."""
+
+    def __init__(self, base_url: str, token: str | None, client_id: str) -> None:
+        base = base_url.rstrip("/")
+        self.api_url = base if base.endswith(API_PREFIX) else base + API_PREFIX
+        self.token = token
+        self.client_id = client_id
+        self.lease_token: str | None = None
+        self.headers = {"X-Client-Id": client_id}
+        if token is not None:
+            self.headers["Authorization"] = f"Bearer {token}"
+
+    def request_args(self, request: _Request) -> dict[str, Any]:
+        headers = dict(self.headers)
+        if self.lease_token is not None:
+            headers[LEASE_HEADER] = self.lease_token
+        args: dict[str, Any] = {"headers": headers}
+        if request.body is not None:
+            # NaN and infinity are sent as written (httpx would refuse them) so that the
+            # server, not the client, says why they are refused.
+            args["content"] = json.dumps(request.body)
+            headers["Content-Type"] = "application/json"
+        return args
+
+    def answer(self, request: _Request, response: httpx.Response) -> Any:
+        granted = response.headers.get(LEASE_HEADER)
+        if granted:
+            self.lease_token = granted
+        raise_for_response(response)
+        if request.text:
+            return response.text
+        data = response.json()
+        if isinstance(data, dict) and isinstance(data.get("lease_token"), str):
+            self.lease_token = data["lease_token"]
+        return data
+
+    def unreachable(self, exc: Exception) -> ConsoleError:
+        return ConsoleError(f"cannot reach the console at {self.api_url}: {exc}")
+
+    def ws_url(self, path: str) -> str:
+        url = self.api_url
+        if url.startswith("https://"):
+            return "wss://" + url.removeprefix("https://") + path
+        return "ws://" + url.removeprefix("http://") + path
+
+    def ws_headers(self) -> dict[str, str]:
+        return {k: v for k, v in self.headers.items() if k == "Authorization"}
+
+
+class _Call(Generic[P, T]):
+    """A call of the API written once as steps: on a ConsoleClient it runs and returns T, on an
+    AsyncConsoleClient it returns an awaitable of T."""
+
+    def __init__(self, steps: Callable[Concatenate[Any, P], Steps[T]]) -> None:
+        self._steps = steps
+        self.__doc__ = steps.__doc__
+        self.__name__ = steps.__name__
+
+    @overload
+    def __get__(self, client: ConsoleClient, owner: type | None = None) -> Callable[P, T]: ...
+
+    @overload
+    def __get__(
+        self, client: AsyncConsoleClient, owner: type | None = None
+    ) -> Callable[P, Awaitable[T]]: ...
+
+    @overload
+    def __get__(self, client: None, owner: type | None = None) -> Self: ...
+
+    def __get__(self, client: Any, owner: type | None = None) -> Any:
+        if client is None:
+            return self
+        steps = self._steps
+
+        def call(*args: P.args, **kwargs: P.kwargs) -> Any:
+            return client._carry_out(steps(client, *args, **kwargs))
+
+        call.__doc__ = steps.__doc__
+        call.__name__ = steps.__name__
+        return call
 
 
 def _move_body(target_um: float | None, by_um: float | None) -> dict[str, float]:
@@ -205,18 +290,199 @@ def parse_telemetry_csv(text: str) -> dict[str, np.ndarray]:
     return out
 
 
-def _samples(message: str | bytes) -> list[dict[str, Any]]:
+def _samples(message: str | bytes) -> tuple[list[dict[str, Any]], str | None]:
+    """A telemetry message's samples, and the acknowledgement to send once they are read."""
     samples: list[dict[str, Any]] = json.loads(message).get("samples", [])
-    return samples
+    ack = json.dumps({"ack": samples[-1]["seq"]}) if samples else None
+    return samples, ack
+
+
+# --- every call, once -------------------------------------------------------------------------
+class _Calls:
+    """The API's calls as steps; ConsoleClient and AsyncConsoleClient carry them out."""
+
+    _session: _Session
+
+    @property
+    def api_url(self) -> str:
+        return self._session.api_url
+
+    @property
+    def client_id(self) -> str:
+        return self._session.client_id
+
+    @property
+    def lease_token(self) -> str | None:
+        """The control lease's token while this client holds it (None before it took it)."""
+        return self._session.lease_token
+
+    # state and configuration
+    @_Call
+    def health(self) -> Steps[dict[str, Any]]:
+        """{"status": "ok"} when the server answers."""
+        return (yield _Request("GET", "/health"))
+
+    @_Call
+    def state(self) -> Steps[dict[str, Any]]:
+        """The latest 1 kHz sample: mode, position_um, target_um, error_nm, in_position,
+        vcm_voltage_v, pzt_voltage_v, coil_current_a, fault, time_s (stage time, s), ..."""
+        return (yield _Request("GET", "/state"))
+
+    @_Call
+    def config(self) -> Steps[dict[str, Any]]:
+        """Soft limits (um), tolerance (nm), move timeout (s), following-error limit (um),
+        controller, and the sensor's range (um)."""
+        return (yield _Request("GET", "/config"))
+
+    @_Call
+    def set_config(self, **changes: float | str) -> Steps[dict[str, Any]]:
+        """PATCH /config with the given keys (soft_min_um, soft_max_um, tolerance_nm,
+        move_timeout_s, following_error_um, controller); returns the new configuration.
+        Limits that exclude where the stage is, or the target of a move under way, raise
+        ConflictError saying so."""
+        return (yield _Request("PATCH", "/config", dict(changes)))
+
+    # motion
+    @_Call
+    def move(
+        self,
+        target_um: float | None = None,
+        by_um: float | None = None,
+        wait: bool = True,
+        timeout_s: float = 10.0,
+    ) -> Steps[dict[str, Any]]:
+        """Move to target_um (absolute, um) or by by_um (relative to the current target, um).
+
+        With wait (the default), polls the move until it ends and returns its metrics (rough_s
+        and settle_s in s, final_error_nm, overshoot_um, pulses, settled, ...) plus move_id;
+        raises MoveFailed if it ended without settling and MoveTimeout after timeout_s.
+        Without wait, returns {"move_id": ...} at once.
+        """
+        accepted = yield _Request("POST", "/move", _move_body(target_um, by_um))
+        if not wait:
+            return {"move_id": accepted["move_id"]}
+        return (yield from self._wait(accepted["move_id"], timeout_s))
+
+    @_Call
+    def move_status(self, move_id: str) -> Steps[dict[str, Any]]:
+        """The move's record: status (queued, moving, settled, superseded, stopped, failed),
+        target_um, start_um, reason, command_latency_ms, metrics (None until finished)."""
+        return (yield _Request("GET", f"/moves/{move_id}"))
+
+    @_Call
+    def wait_move(self, move_id: str, timeout_s: float = 10.0) -> Steps[dict[str, Any]]:
+        """Wait for a move started without waiting; returns its metrics as move() does."""
+        return (yield from self._wait(move_id, timeout_s))
+
+    def _wait(self, move_id: str, timeout_s: float) -> Steps[dict[str, Any]]:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            record = yield _Request("GET", f"/moves/{move_id}")
+            if _finished(record):
+                return _result(record)
+            if time.monotonic() > deadline:
+                raise MoveTimeout(record, timeout_s)
+            yield _Pause(POLL_S)
+
+    @_Call
+    def jog(
+        self, step_um: float, wait: bool = True, timeout_s: float = 10.0
+    ) -> Steps[dict[str, Any]]:
+        """A tweak: a relative move of step_um (um). Waits and returns metrics as move()."""
+        accepted = yield _Request("POST", "/jog", {"step_um": step_um})
+        if not wait:
+            return {"move_id": accepted["move_id"]}
+        return (yield from self._wait(accepted["move_id"], timeout_s))
+
+    @_Call
+    def jog_continuous(self, velocity_um_s: float) -> Steps[None]:
+        """Jog at velocity_um_s (um/s); it stops by itself unless renewed within 0.5 s."""
+        yield _Request("POST", "/jog/continuous", {"velocity_um_s": velocity_um_s})
+
+    @_Call
+    def jog_stop(self) -> Steps[None]:
+        """End a continuous jog (the stage stops and holds)."""
+        yield _Request("POST", "/jog/stop")
+
+    @_Call
+    def stop(self) -> Steps[None]:
+        """Halt and hold. Any client may stop the stage."""
+        yield _Request("POST", "/stop")
+
+    @_Call
+    def estop(self) -> Steps[None]:
+        """Both drives to zero, latched until reset(). Any client may e-stop the stage."""
+        yield _Request("POST", "/estop")
+
+    @_Call
+    def reset(self) -> Steps[None]:
+        """Clear a fault or an e-stop; the stage comes back idle."""
+        yield _Request("POST", "/reset")
+
+    # the control lease
+    @_Call
+    def lease(self) -> Steps[dict[str, Any]]:
+        """Who holds control: {"holder": client id or None, "since_s": s or None}."""
+        return (yield _Request("GET", "/lease"))
+
+    @_Call
+    def acquire(self, takeover: bool = False) -> Steps[dict[str, Any]]:
+        """Take the control lease (from whoever holds it, with takeover; audited). The token
+        it returns is kept and sent with every later command."""
+        return (yield _Request("POST", "/lease/takeover" if takeover else "/lease"))
+
+    @_Call
+    def release(self) -> Steps[dict[str, Any]]:
+        """Give the control lease back."""
+        info = yield _Request("DELETE", "/lease")
+        self._session.lease_token = None
+        return info
+
+    def _give_back(self) -> Steps[None]:
+        """On close: give the lease back if this client took it (a lease since taken over
+        by someone else is theirs: the server refuses, and that is fine)."""
+        if self._session.lease_token is None:
+            return
+        with contextlib.suppress(ConsoleError):  # gone, or the lease is no longer ours
+            yield _Request("DELETE", "/lease")
+        self._session.lease_token = None
+
+    # recorded runs
+    @_Call
+    def runs(self) -> Steps[list[dict[str, Any]]]:
+        """Every recorded motion, oldest first: run_id, started_wall, ended_wall (None while
+        recording), samples, status ("recording", "complete", or "interrupted": cut short
+        by a crash), bytes."""
+        return (yield _Request("GET", "/runs"))
+
+    @_Call
+    def latest_run(self, timeout_s: float = 10.0) -> Steps[dict[str, Any] | None]:
+        """The newest run once its recording has ended (one second after the stage came to
+        rest), or None if nothing was recorded yet. Call it before a move, so the move starts
+        a run of its own, and after it, to get that run."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            runs = yield _Request("GET", "/runs")
+            if not runs or runs[-1]["ended_wall"] is not None:
+                return runs[-1] if runs else None
+            if time.monotonic() > deadline:
+                raise ConsoleError(f"run {runs[-1]['run_id']} still recording after {timeout_s} s")
+            yield _Pause(0.1)
+
+    @_Call
+    def run_telemetry(self, run_id: str) -> Steps[dict[str, np.ndarray]]:
+        """A recorded run's 1 kHz telemetry as numpy arrays, one per CSV column."""
+        text = yield _Request("GET", f"/runs/{run_id}/telemetry.csv", text=True)
+        return parse_telemetry_csv(text)
 
 
 # --- the synchronous client -------------------------------------------------------------------
-class ConsoleClient:
+class ConsoleClient(_Calls):
     """A synchronous client of one console.
 
     base_url: the console's address, e.g. "http://127.0.0.1:8000" (with or without /api/v1).
     token: the bearer token, if the server was started with one.
-    client_id: who this client is, for the control lease and the audit log.
+    client_id: the name the page and the audit log show for this client.
     timeout_s: the HTTP timeout of each request, s.
     release_on_close: close() (and leaving a `with` block) gives back the control lease if
         this client holds it, so that the next script or the page can take control.
@@ -231,12 +497,9 @@ class ConsoleClient:
         timeout_s: float = 10.0,
         release_on_close: bool = True,
     ) -> None:
-        self.api_url = _api_url(base_url)
-        self.client_id = client_id
+        self._session = _Session(base_url, token, client_id)
         self.release_on_close = release_on_close
-        self._http = httpx.Client(
-            base_url=self.api_url, headers=_headers(token, client_id), timeout=timeout_s
-        )
+        self._http = httpx.Client(base_url=self._session.api_url, timeout=timeout_s)
 
     def __enter__(self) -> Self:
         return self
@@ -252,167 +515,52 @@ class ConsoleClient:
     def close(self) -> None:
         """Give back the control lease if this client holds it, and close the connection."""
         if self.release_on_close:
-            try:
-                if self.lease()["holder"] == self.client_id:
-                    self.release()
-            except ConsoleError:
-                pass  # the server is gone or refused: nothing to give back
+            self._carry_out(self._give_back())
         self._http.close()
 
-    def _request(self, method: str, path: str, body: dict[str, Any] | None = None) -> Any:
-        try:
-            response = self._http.request(method, path, **_body(body))
-        except httpx.TransportError as exc:
-            raise ConsoleError(f"cannot reach the console at {self.api_url}: {exc}") from exc
-        raise_for_response(response)
-        return response.json()
-
-    # state and configuration
-    def health(self) -> dict[str, str]:
-        """{"status": "ok"} when the server answers."""
-        result: dict[str, str] = self._request("GET", "/health")
-        return result
-
-    def state(self) -> dict[str, Any]:
-        """The latest 1 kHz sample: mode, position_um, target_um, error_nm, in_position,
-        vcm_voltage_v, pzt_voltage_v, coil_current_a, fault, time_s (stage time, s), ..."""
-        result: dict[str, Any] = self._request("GET", "/state")
-        return result
-
-    def config(self) -> dict[str, Any]:
-        """Soft limits (um), tolerance (nm), move timeout (s), following-error limit (um),
-        controller, and the sensor's range (um)."""
-        result: dict[str, Any] = self._request("GET", "/config")
-        return result
-
-    def set_config(self, **changes: float | str) -> dict[str, Any]:
-        """PATCH /config with the given keys (soft_min_um, soft_max_um, tolerance_nm,
-        move_timeout_s, following_error_um, controller); returns the new configuration."""
-        result: dict[str, Any] = self._request("PATCH", "/config", dict(changes))
-        return result
-
-    # motion
-    def move(
-        self,
-        target_um: float | None = None,
-        by_um: float | None = None,
-        wait: bool = True,
-        timeout_s: float = 10.0,
-    ) -> dict[str, Any]:
-        """Move to target_um (absolute, um) or by by_um (relative to the current target, um).
-
-        With wait (the default), polls the move until it ends and returns its metrics
-        (spec/metrics.md: rough_s and settle_s in s, final_error_nm, overshoot_um, pulses,
-        settled, ...) plus move_id; raises MoveFailed if it ended without settling and
-        MoveTimeout after timeout_s. Without wait, returns {"move_id": ...} at once.
-        """
-        accepted = self._request("POST", "/move", _move_body(target_um, by_um))
-        if not wait:
-            return {"move_id": accepted["move_id"]}
-        return self.wait_move(accepted["move_id"], timeout_s)
-
-    def move_status(self, move_id: str) -> dict[str, Any]:
-        """The move's record: status (queued, moving, settled, superseded, stopped, failed),
-        target_um, start_um, reason, command_latency_ms, metrics (None until finished)."""
-        result: dict[str, Any] = self._request("GET", f"/moves/{move_id}")
-        return result
-
-    def wait_move(self, move_id: str, timeout_s: float = 10.0) -> dict[str, Any]:
-        """Wait for a move started without waiting; returns its metrics as move() does."""
-        deadline = time.monotonic() + timeout_s
+    def _carry_out(self, steps: Steps[T]) -> T:
+        answer: Any = None
+        failure: ConsoleError | None = None
         while True:
-            record = self.move_status(move_id)
-            if _finished(record):
-                return _result(record)
-            if time.monotonic() > deadline:
-                raise MoveTimeout(record, timeout_s)
-            time.sleep(POLL_S)
-
-    def jog(self, step_um: float, wait: bool = True, timeout_s: float = 10.0) -> dict[str, Any]:
-        """A tweak: a relative move of step_um (um). Waits and returns metrics as move()."""
-        accepted = self._request("POST", "/jog", {"step_um": step_um})
-        if not wait:
-            return {"move_id": accepted["move_id"]}
-        return self.wait_move(accepted["move_id"], timeout_s)
-
-    def jog_continuous(self, velocity_um_s: float) -> None:
-        """Jog at velocity_um_s (um/s); it stops by itself unless renewed within 0.5 s."""
-        self._request("POST", "/jog/continuous", {"velocity_um_s": velocity_um_s})
-
-    def jog_stop(self) -> None:
-        """End a continuous jog (the stage stops and holds)."""
-        self._request("POST", "/jog/stop")
-
-    def stop(self) -> None:
-        """Halt and hold. Any client may stop the stage."""
-        self._request("POST", "/stop")
-
-    def estop(self) -> None:
-        """Both drives to zero, latched until reset(). Any client may e-stop the stage."""
-        self._request("POST", "/estop")
-
-    def reset(self) -> None:
-        """Clear a fault or an e-stop; the stage comes back idle."""
-        self._request("POST", "/reset")
-
-    # the control lease
-    def lease(self) -> dict[str, Any]:
-        """Who holds control: {"holder": client id or None, "since_s": s or None}."""
-        result: dict[str, Any] = self._request("GET", "/lease")
-        return result
-
-    def acquire(self, takeover: bool = False) -> dict[str, Any]:
-        """Take the control lease (from whoever holds it, with takeover; audited)."""
-        result: dict[str, Any] = self._request("POST", "/lease/takeover" if takeover else "/lease")
-        return result
-
-    def release(self) -> dict[str, Any]:
-        """Give the control lease back."""
-        result: dict[str, Any] = self._request("DELETE", "/lease")
-        return result
-
-    # recorded runs and live telemetry
-    def runs(self) -> list[dict[str, Any]]:
-        """Every recorded motion, oldest first: run_id, started_wall, ended_wall (None while
-        recording), samples, status ("complete" or "interrupted"), bytes."""
-        result: list[dict[str, Any]] = self._request("GET", "/runs")
-        return result
-
-    def latest_run(self, timeout_s: float = 10.0) -> dict[str, Any] | None:
-        """The newest run once its recording has ended (one second after the stage came to
-        rest), or None if nothing was recorded yet. Call it before a move, so the move starts
-        a run of its own, and after it, to get that run."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            runs = self.runs()
-            if not runs or runs[-1]["ended_wall"] is not None:
-                return runs[-1] if runs else None
-            if time.monotonic() > deadline:
-                raise ConsoleError(f"run {runs[-1]['run_id']} still recording after {timeout_s} s")
-            time.sleep(0.1)
-
-    def run_telemetry(self, run_id: str) -> dict[str, np.ndarray]:
-        """A recorded run's 1 kHz telemetry as numpy arrays, one per CSV column."""
-        try:
-            response = self._http.get(f"/runs/{run_id}/telemetry.csv")
-        except httpx.TransportError as exc:
-            raise ConsoleError(f"cannot reach the console at {self.api_url}: {exc}") from exc
-        raise_for_response(response)
-        return parse_telemetry_csv(response.text)
+            try:
+                step = steps.send(answer) if failure is None else steps.throw(failure)
+            except StopIteration as done:
+                return done.value
+            answer = failure = None
+            if isinstance(step, _Pause):
+                time.sleep(step.seconds)
+                continue
+            try:
+                response = self._http.request(
+                    step.method, step.path, **self._session.request_args(step)
+                )
+                answer = self._session.answer(step, response)
+            except httpx.TransportError as exc:
+                failure = self._session.unreachable(exc)
+            except ConsoleError as exc:
+                failure = exc
 
     def telemetry(self, open_timeout_s: float = 10.0) -> Iterator[dict[str, Any]]:
         """Live samples from /ws/telemetry, one dict each (seq, t_s, position_um, target_um,
-        vcm_voltage_v, pzt_voltage_v, mode), about 1000 a second, until you stop iterating.
-        The socket closes when the loop ends (break) or the iterator is closed."""
-        url = _ws_url(self.api_url, "/ws/telemetry")
-        with websockets.sync.client.connect(url, open_timeout=open_timeout_s) as ws:
+        vcm_voltage_v, pzt_voltage_v, coil_current_a, mode, ...), about 1000 a second, until
+        you stop iterating. Each message is acknowledged once you have taken its samples: read
+        slower than they come and you get the newest samples, never stale ones (seq jumps
+        where some were left out). The socket closes when the loop ends or the iterator is
+        closed."""
+        url = self._session.ws_url("/ws/telemetry?ack=1")
+        with websockets.sync.client.connect(
+            url, open_timeout=open_timeout_s, additional_headers=self._session.ws_headers()
+        ) as ws:
             for message in ws:
-                yield from _samples(message)
+                samples, ack = _samples(message)
+                yield from samples
+                if ack is not None:
+                    ws.send(ack)
 
 
 # --- the asyncio client -----------------------------------------------------------------------
-class AsyncConsoleClient:
-    """The asyncio twin of ConsoleClient: the same methods, awaited."""
+class AsyncConsoleClient(_Calls):
+    """The asyncio twin of ConsoleClient: the same calls, awaited."""
 
     def __init__(
         self,
@@ -423,12 +571,9 @@ class AsyncConsoleClient:
         timeout_s: float = 10.0,
         release_on_close: bool = True,
     ) -> None:
-        self.api_url = _api_url(base_url)
-        self.client_id = client_id
+        self._session = _Session(base_url, token, client_id)
         self.release_on_close = release_on_close
-        self._http = httpx.AsyncClient(
-            base_url=self.api_url, headers=_headers(token, client_id), timeout=timeout_s
-        )
+        self._http = httpx.AsyncClient(base_url=self._session.api_url, timeout=timeout_s)
 
     async def __aenter__(self) -> Self:
         return self
@@ -444,128 +589,40 @@ class AsyncConsoleClient:
     async def aclose(self) -> None:
         """Give back the control lease if this client holds it, and close the connection."""
         if self.release_on_close:
-            try:
-                if (await self.lease())["holder"] == self.client_id:
-                    await self.release()
-            except ConsoleError:
-                pass
+            await self._carry_out(self._give_back())
         await self._http.aclose()
 
-    async def _request(self, method: str, path: str, body: dict[str, Any] | None = None) -> Any:
-        try:
-            response = await self._http.request(method, path, **_body(body))
-        except httpx.TransportError as exc:
-            raise ConsoleError(f"cannot reach the console at {self.api_url}: {exc}") from exc
-        raise_for_response(response)
-        return response.json()
-
-    async def health(self) -> dict[str, str]:
-        result: dict[str, str] = await self._request("GET", "/health")
-        return result
-
-    async def state(self) -> dict[str, Any]:
-        result: dict[str, Any] = await self._request("GET", "/state")
-        return result
-
-    async def config(self) -> dict[str, Any]:
-        result: dict[str, Any] = await self._request("GET", "/config")
-        return result
-
-    async def set_config(self, **changes: float | str) -> dict[str, Any]:
-        result: dict[str, Any] = await self._request("PATCH", "/config", dict(changes))
-        return result
-
-    async def move(
-        self,
-        target_um: float | None = None,
-        by_um: float | None = None,
-        wait: bool = True,
-        timeout_s: float = 10.0,
-    ) -> dict[str, Any]:
-        """See ConsoleClient.move."""
-        accepted = await self._request("POST", "/move", _move_body(target_um, by_um))
-        if not wait:
-            return {"move_id": accepted["move_id"]}
-        return await self.wait_move(accepted["move_id"], timeout_s)
-
-    async def move_status(self, move_id: str) -> dict[str, Any]:
-        result: dict[str, Any] = await self._request("GET", f"/moves/{move_id}")
-        return result
-
-    async def wait_move(self, move_id: str, timeout_s: float = 10.0) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout_s
+    async def _carry_out(self, steps: Steps[T]) -> T:
+        answer: Any = None
+        failure: ConsoleError | None = None
         while True:
-            record = await self.move_status(move_id)
-            if _finished(record):
-                return _result(record)
-            if time.monotonic() > deadline:
-                raise MoveTimeout(record, timeout_s)
-            await asyncio.sleep(POLL_S)
-
-    async def jog(
-        self, step_um: float, wait: bool = True, timeout_s: float = 10.0
-    ) -> dict[str, Any]:
-        accepted = await self._request("POST", "/jog", {"step_um": step_um})
-        if not wait:
-            return {"move_id": accepted["move_id"]}
-        return await self.wait_move(accepted["move_id"], timeout_s)
-
-    async def jog_continuous(self, velocity_um_s: float) -> None:
-        await self._request("POST", "/jog/continuous", {"velocity_um_s": velocity_um_s})
-
-    async def jog_stop(self) -> None:
-        await self._request("POST", "/jog/stop")
-
-    async def stop(self) -> None:
-        await self._request("POST", "/stop")
-
-    async def estop(self) -> None:
-        await self._request("POST", "/estop")
-
-    async def reset(self) -> None:
-        await self._request("POST", "/reset")
-
-    async def lease(self) -> dict[str, Any]:
-        result: dict[str, Any] = await self._request("GET", "/lease")
-        return result
-
-    async def acquire(self, takeover: bool = False) -> dict[str, Any]:
-        result: dict[str, Any] = await self._request(
-            "POST", "/lease/takeover" if takeover else "/lease"
-        )
-        return result
-
-    async def release(self) -> dict[str, Any]:
-        result: dict[str, Any] = await self._request("DELETE", "/lease")
-        return result
-
-    async def runs(self) -> list[dict[str, Any]]:
-        result: list[dict[str, Any]] = await self._request("GET", "/runs")
-        return result
-
-    async def latest_run(self, timeout_s: float = 10.0) -> dict[str, Any] | None:
-        """See ConsoleClient.latest_run."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            runs = await self.runs()
-            if not runs or runs[-1]["ended_wall"] is not None:
-                return runs[-1] if runs else None
-            if time.monotonic() > deadline:
-                raise ConsoleError(f"run {runs[-1]['run_id']} still recording after {timeout_s} s")
-            await asyncio.sleep(0.1)
-
-    async def run_telemetry(self, run_id: str) -> dict[str, np.ndarray]:
-        try:
-            response = await self._http.get(f"/runs/{run_id}/telemetry.csv")
-        except httpx.TransportError as exc:
-            raise ConsoleError(f"cannot reach the console at {self.api_url}: {exc}") from exc
-        raise_for_response(response)
-        return parse_telemetry_csv(response.text)
+            try:
+                step = steps.send(answer) if failure is None else steps.throw(failure)
+            except StopIteration as done:
+                return done.value
+            answer = failure = None
+            if isinstance(step, _Pause):
+                await asyncio.sleep(step.seconds)
+                continue
+            try:
+                response = await self._http.request(
+                    step.method, step.path, **self._session.request_args(step)
+                )
+                answer = self._session.answer(step, response)
+            except httpx.TransportError as exc:
+                failure = self._session.unreachable(exc)
+            except ConsoleError as exc:
+                failure = exc
 
     async def telemetry(self, open_timeout_s: float = 10.0) -> AsyncIterator[dict[str, Any]]:
         """Live samples from /ws/telemetry (see ConsoleClient.telemetry)."""
-        url = _ws_url(self.api_url, "/ws/telemetry")
-        async with websockets.connect(url, open_timeout=open_timeout_s) as ws:
+        url = self._session.ws_url("/ws/telemetry?ack=1")
+        async with websockets.connect(
+            url, open_timeout=open_timeout_s, additional_headers=self._session.ws_headers()
+        ) as ws:
             async for message in ws:
-                for sample in _samples(message):
+                samples, ack = _samples(message)
+                for sample in samples:
                     yield sample
+                if ack is not None:
+                    await ws.send(ack)

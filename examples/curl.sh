@@ -4,23 +4,28 @@
 #
 #   bash examples/curl.sh [URL] [TARGET_UM]       (default http://127.0.0.1:8000, 300)
 #
-# With a token on the console, export PIEZO_CONSOLE_TOKEN first. Writes move.csv here.
+# With a token on the console, export PIEZO_CONSOLE_TOKEN first. Writes move.csv here. It takes
+# the control lease first (POST /lease) and sends its token with every command.
 set -euo pipefail
 url=${1:-http://127.0.0.1:8000}/api/v1
 target=${2:-300}
 auth=()
 [ -n "${PIEZO_CONSOLE_TOKEN:-}" ] && auth=(-H "Authorization: Bearer $PIEZO_CONSOLE_TOKEN")
+lease=()
 post() {  # POST JSON; print the body; fail with the server's message on an HTTP error
-    curl -sS --fail-with-body "${auth[@]}" -H "X-Client-Id: curl" \
+    curl -sS --fail-with-body "${auth[@]}" "${lease[@]}" -H "X-Client-Id: curl" \
         -H "Content-Type: application/json" -X POST "$url$1" -d "$2"
 }
+get() { curl -sS --fail-with-body "${auth[@]}" "$url$1"; }
 field() { sed -nE "s/.*\"$1\": ?\"?([^,\"}]*)\"?.*/\1/p"; }
 
 curl -sS --fail "$url/health"; echo
+token=$(post /lease '{}' | field lease_token)
+lease=(-H "X-Lease-Token: $token")
 wait_move() {  # poll GET /moves/{id} until the move is finished and its metrics are in
     local record status
     for _ in $(seq 1 500); do
-        record=$(curl -sS --fail "$url/moves/$1")
+        record=$(get "/moves/$1")
         status=$(echo "$record" | field status)
         if [ "$status" != queued ] && [ "$status" != moving ] &&
             { [ "$status" != settled ] || ! echo "$record" | grep -q '"metrics":null'; }; then
@@ -35,7 +40,7 @@ wait_move() {  # poll GET /moves/{id} until the move is finished and its metrics
 last_run() {  # the newest run, once its recording has ended (1 s after the stage is at rest)
     local runs
     for _ in $(seq 1 100); do
-        runs=$(curl -sS --fail "$url/runs")
+        runs=$(get /runs)
         if ! echo "$runs" | grep -q '"ended_wall":null'; then
             echo "$runs" | { grep -oE '"run_id":"[^"]+"' || true; } | tail -n 1 | cut -d'"' -f4
             return
@@ -53,10 +58,10 @@ wait_move "$id"
 id=$(post /move '{"by_um": -0.05}' | field move_id)
 echo "move $id by -0.05 um:"
 wait_move "$id"
-curl -sS --fail "$url/state"; echo
+get /state; echo
 run=$(last_run)
 [ "$run" != "$before" ] || { echo "curl.sh: no new run recorded" >&2; exit 1; }
-curl -sS --fail -o move.csv "$url/runs/$run/telemetry.csv"
+curl -sS --fail "${auth[@]}" -o move.csv "$url/runs/$run/telemetry.csv"
 echo "run $run: $(($(wc -l <move.csv) - 1)) samples at 1 kHz -> move.csv"
 # Give control back, so that the page or another script can take it.
-curl -sS --fail "${auth[@]}" -H "X-Client-Id: curl" -X DELETE "$url/lease" >/dev/null
+curl -sS --fail "${auth[@]}" "${lease[@]}" -X DELETE "$url/lease" >/dev/null

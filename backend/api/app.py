@@ -9,13 +9,17 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request, status
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
+from backend.api.deps import LeaseHeader
 from backend.api.hub import TelemetryHub
+from backend.api.limits import InputLimits
 from backend.api.routers import (
     config,
     health,
@@ -29,6 +33,7 @@ from backend.api.routers import (
     viser_proxy,
 )
 from backend.api.routers import telemetry as telemetry_router
+from backend.api.schemas import DISTANCES, POSITIONS
 from backend.runtime.service import ConsoleService, InvalidInput, NoAnswer, Refused
 
 PREFIX = "/api/v1"
@@ -38,6 +43,7 @@ FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
 @dataclass(frozen=True, slots=True)
 class Settings:
     token: str | None = None
+    public_read: bool = False  # with a token: reads open to anyone (--public-read)
     viser: bool = True  # the 3D scene, on loopback; off for headless test servers
     frontend_dir: Path = FRONTEND_DIR
 
@@ -50,7 +56,6 @@ def create_app(settings: Settings, service: ConsoleService) -> FastAPI:
         hub = TelemetryHub(service.first.ring)
         app.state.console = service
         app.state.hub = hub
-        app.state.token = settings.token
         hub.start(asyncio.get_running_loop())
         scene = None
         if settings.viser:
@@ -71,8 +76,11 @@ def create_app(settings: Settings, service: ConsoleService) -> FastAPI:
         title="piezo-vcm-console",
         version="0.1.0",
         lifespan=lifespan,
-        description="Operator console for the combined piezo-VCM nanopositioning stage.",
+        description=DESCRIPTION,
     )
+    app.state.token = settings.token
+    app.state.public_read = settings.public_read or settings.token is None
+    app.openapi = lambda: _openapi(app, service, settings.token is not None)  # type: ignore[method-assign]
 
     @app.exception_handler(InvalidInput)
     async def invalid(_: Request, exc: InvalidInput) -> JSONResponse:
@@ -108,11 +116,58 @@ def create_app(settings: Settings, service: ConsoleService) -> FastAPI:
             status_code=status.HTTP_503_SERVICE_UNAVAILABLE, content={"detail": str(exc)}
         )
 
-    for module in (health, state, moves, jog, motion, config, runs, lease, sim, telemetry_router):
+    routers = (health, state, moves, jog, motion, config, runs, lease, sim, telemetry_router)
+    for module in routers:
         app.include_router(module.router, prefix=PREFIX)
     app.include_router(viser_proxy.router)
     _mount_frontend(app, settings.frontend_dir)
+    methods = [
+        (PREFIX + route.path, set(route.methods))
+        for module in routers
+        for route in module.router.routes
+        if getattr(route, "methods", None)
+    ]
+    app.add_middleware(LeaseHeader)
+    app.add_middleware(InputLimits, routes=methods)
     return app
+
+
+DESCRIPTION = """Operator console for the combined piezo-VCM nanopositioning stage.
+
+Positions are in um, errors in nm, times in s, voltages in V. Commands need the control lease:
+the first command while nobody holds it takes it, and its answer carries the lease token in
+the `X-Lease-Token` header; send it with every command after (or take the lease with
+`POST /lease`). Stop and E-STOP need no lease and are never refused for their headers or body.
+With a token configured, every request but `/health` needs `Authorization: Bearer <token>`
+(reads too, unless the console was started with `--public-read`). Inputs are bounded: bodies
+to 64 KiB (413), headers to 8 KiB (431), JSON to 32 levels (400)."""
+
+
+def _openapi(app: FastAPI, service: ConsoleService, secured: bool) -> dict[str, Any]:
+    """The document as this console runs: the token's scheme only when there is a token, and
+    the sensor's own range as the bounds of positions."""
+    if app.openapi_schema is not None:
+        return app.openapi_schema
+    schema = get_openapi(
+        title=app.title, version=app.version, description=app.description, routes=app.routes
+    )
+    if not secured:
+        schema.get("components", {}).pop("securitySchemes", None)
+        for item in schema.get("paths", {}).values():
+            for operation in item.values():
+                if isinstance(operation, dict):
+                    operation.pop("security", None)
+    lo, hi = (round(v * 1e6, 6) for v in (service.first.sensor_min_m, service.first.sensor_max_m))
+    models = schema.get("components", {}).get("schemas", {})
+    for bounds, groups in (((lo, hi), POSITIONS), ((lo - hi, hi - lo), DISTANCES)):
+        for model, fields in groups.items():
+            for name in fields:
+                prop = models.get(model, {}).get("properties", {}).get(name, {})
+                for option in prop.get("anyOf", [prop]):
+                    if option.get("type") == "number":
+                        option["minimum"], option["maximum"] = bounds
+    app.openapi_schema = schema
+    return schema
 
 
 def _mount_frontend(app: FastAPI, frontend: Path) -> None:

@@ -1,9 +1,25 @@
-"""WebSocket telemetry: every 1 kHz sample to every client that keeps up.
+"""WebSocket telemetry: every 1 kHz sample to every client that keeps up, and no stale data to
+one that does not.
 
 A publisher thread takes new samples from the telemetry ring every 25 ms (40 messages a second),
-encodes them once, and hands the bytes to the event loop; the event loop only puts them into each
-client's bounded queue. A client that falls behind loses its oldest messages (counted), never
-slows the control loop or the other clients.
+encodes them once (the live columns of backend.records.TELEMETRY), and hands them to the event
+loop, which only queues them for each client. Per client:
+
+- A client that acknowledges what it read (it connects with `?ack=1` and sends `{"ack": seq}`
+  when it wants more, as the page and the Python client do) has one message at a time on the
+  way: the next goes when it acknowledges, and carries
+  every sample that came meanwhile. However slowly it reads, what it gets is the newest the
+  server had when it asked; a backlog beyond BOUND_S loses its oldest samples, counted in
+  `"dropped": N` of the message that follows.
+- A client that does not acknowledge (connected without ack=1, and has sent no ack) is sent messages
+  as fast as its connection takes them, a backlog merged into one message; beyond BOUND_S the
+  oldest samples go (counted in `"dropped"`). What its connection holds unread the server
+  cannot count, so the keepalive measures it: a ping every PING_INTERVAL_S not answered within
+  PING_TIMEOUT_S closes the socket (1011, "keepalive ping timeout"; the WebSocket settings in
+  backend.cli), and a send that cannot go for BOUND_S closes it with 1008, saying so. It may
+  still read what its own buffers hold: acknowledge to read only fresh data.
+
+A fast client beside a slow one misses nothing; neither ever slows the control loop.
 """
 
 from __future__ import annotations
@@ -12,20 +28,76 @@ import asyncio
 import json
 import math
 import threading
+import time
+from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
-from backend.records import Mode
+from backend.records import LIVE_COLUMNS, TELEMETRY, Mode
 from backend.runtime.telemetry import TelemetryRing
 
 PERIOD_S = 0.025
-QUEUE_MESSAGES = 200  # 5 s of telemetry per client
+BOUND_S = 2.0  # no reader is sent a backlog older than this
+QUEUE_MESSAGES = round(BOUND_S / PERIOD_S)
+PING_INTERVAL_S = 1.0
+PING_TIMEOUT_S = BOUND_S
+_DECIMALS = {c.name: c.decimals for c in TELEMETRY}
+
+
+@dataclass(frozen=True, slots=True)
+class Message:
+    """One publication: the JSON objects of its samples, comma-separated."""
+
+    first_seq: int
+    last_seq: int
+    samples: int
+    body: str
 
 
 @dataclass(eq=False)
 class Subscriber:
-    queue: asyncio.Queue[str] = field(default_factory=lambda: asyncio.Queue(QUEUE_MESSAGES))
-    dropped: int = 0
+    pending: deque[Message] = field(default_factory=deque)
+    dropped: int = 0  # samples never sent to this client
+    pending_dropped: int = 0  # of those, not yet reported to it
     sent: int = 0
+    acking: bool = False  # it acknowledges (said so when it connected, or has acked)
+    acked_seq: int | None = None
+    in_flight: tuple[int, float] | None = None  # (last seq, when sent) awaiting its ack
+    ack_lag_s: float = 0.0  # how long its newest acknowledgement took
+    wake: asyncio.Event = field(default_factory=asyncio.Event)
+
+    def put(self, message: Message) -> None:
+        self.pending.append(message)
+        while len(self.pending) > QUEUE_MESSAGES:
+            old = self.pending.popleft()
+            self.dropped += old.samples
+            self.pending_dropped += old.samples
+        self.wake.set()
+
+    @property
+    def ready(self) -> bool:
+        """Something to send, and (for a client that acknowledges) nothing unacknowledged."""
+        return bool(self.pending) and not (self.in_flight is not None and self.acking)
+
+    def take(self) -> str:
+        """Everything pending as one message, with the count of samples left out before it."""
+        messages = list(self.pending)
+        self.pending.clear()
+        head = f'{{"dropped": {self.pending_dropped}, ' if self.pending_dropped else "{"
+        self.pending_dropped = 0
+        self.in_flight = (messages[-1].last_seq, time.monotonic())
+        return head + '"samples": [' + ",".join(m.body for m in messages if m.body) + "]}"
+
+    def ack(self, seq: int) -> None:
+        """The client has read up to seq and wants more."""
+        self.acking = True
+        if self.acked_seq is None or seq > self.acked_seq:
+            self.acked_seq = seq
+        if self.in_flight is not None and seq >= self.in_flight[0]:
+            self.ack_lag_s = time.monotonic() - self.in_flight[1]
+            self.in_flight = None
+            self.wake.set()
 
 
 class TelemetryHub:
@@ -45,8 +117,8 @@ class TelemetryHub:
         self._stop.set()
         self._thread.join(2.0)
 
-    def subscribe(self) -> Subscriber:
-        sub = Subscriber()
+    def subscribe(self, acking: bool = False) -> Subscriber:
+        sub = Subscriber(acking=acking)
         self.subscribers.add(sub)
         return sub
 
@@ -61,47 +133,32 @@ class TelemetryHub:
             if n == 0:
                 continue
             next_seq = int(cols["seq"][-1]) + 1
-            samples = [
-                {
-                    "seq": int(s),
-                    "t_s": round(float(t), 6),
-                    "position_um": _finite(p),
-                    "target_um": _finite(g),
-                    "vcm_voltage_v": round(float(v), 5),
-                    "pzt_voltage_v": round(float(z), 3),
-                    "mode": Mode.from_code(int(m)).value,
-                    "u_eq_v": round(float(ue), 4),
-                    "delta_u_v": round(float(du), 4),
-                }
-                for s, t, p, g, v, z, m, ue, du in zip(
-                    cols["seq"],
-                    cols["t_s"],
-                    cols["position_um"],
-                    cols["target_um"],
-                    cols["vcm_voltage_v"],
-                    cols["pzt_voltage_v"],
-                    cols["mode"],
-                    cols["u_eq_v"],
-                    cols["delta_u_v"],
-                    strict=True,
-                )
-            ]
-            payload = json.dumps({"samples": samples}, allow_nan=False, default=str)
+            message = Message(int(cols["seq"][0]), next_seq - 1, n, _encode(cols, n))
             loop = self._loop
             if loop is not None and not loop.is_closed():
-                loop.call_soon_threadsafe(self._fan_out, payload)
+                loop.call_soon_threadsafe(self._fan_out, message)
 
-    def _fan_out(self, payload: str) -> None:
+    def _fan_out(self, message: Message) -> None:
         self.messages += 1
         for sub in self.subscribers:
-            q = sub.queue
-            if q.full():
-                q.get_nowait()
-                sub.dropped += 1
-            q.put_nowait(payload)
+            sub.put(message)
 
 
-def _finite(value: float) -> float | None:
-    """JSON has no NaN: a missing reading is null."""
-    v = float(value)
-    return v if math.isfinite(v) else None
+def _encode(cols: Mapping[str, Any], n: int) -> str:
+    """The samples as comma-separated JSON objects, each number rounded to its column's
+    decimals (JSON has no NaN: a missing value is null)."""
+    arrays = {name: cols[name] for name in ("seq", *LIVE_COLUMNS)}
+    samples = []
+    for i in range(n):
+        sample: dict[str, object] = {}
+        for name, column in arrays.items():
+            value = column[i]
+            if name == "seq":
+                sample[name] = int(value)
+            elif name == "mode":
+                sample[name] = Mode.from_code(int(value)).value
+            else:
+                v = float(value)
+                sample[name] = round(v, _DECIMALS[name]) if math.isfinite(v) else None
+        samples.append(sample)
+    return ",".join(json.dumps(sample, allow_nan=False) for sample in samples)

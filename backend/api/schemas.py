@@ -1,22 +1,53 @@
 """Request and response models at the API boundary. Strict: numbers must be JSON numbers, NaN
-and infinity are refused, unknown fields are refused, and every unit is in the field's name."""
+and infinity are refused, unknown fields are refused, and every unit is in the field's name.
+The rules are in the schema where JSON Schema can say them (bounds, exactly one of two fields),
+so a generated client or a fuzzer knows them; the soft limits, which the operator sets, are the
+server's to check (422 naming the limit)."""
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic.json_schema import SkipJsonSchema
 
 from backend.records import Mode
 
 STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
-Finite = float
+MAX_JOG_UM_S = 5000.0
+# Positions are bounded by the axis's sensor, which the console knows only once it runs: the
+# app writes those bounds into the document (backend.api.app), and the service checks them
+# (with the soft limits, naming both).
+POSITIONS = {"MoveRequest": ("target_um",), "ConfigPatch": ("soft_min_um", "soft_max_um")}
+DISTANCES = {"MoveRequest": ("by_um",), "JogStep": ("step_um",)}
+FAULTS = Literal["sensor_dropout", "sensor_out_of_range", "amplifier_overload", "pzt_open_circuit"]
+
+
+def _exactly_one_of(*names: str) -> dict[str, Any]:
+    return {
+        "oneOf": [
+            {"required": [name], "not": {"required": [n for n in names if n != name]}}
+            for name in names
+        ]
+    }
 
 
 class MoveRequest(BaseModel):
-    model_config = STRICT
-    target_um: Finite | None = Field(None, description="absolute target, um")
-    by_um: Finite | None = Field(None, description="relative move from the current target, um")
+    """Exactly one of target_um (absolute) and by_um (relative to the current target)."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        strict=True,
+        allow_inf_nan=False,
+        json_schema_extra=_exactly_one_of("target_um", "by_um"),
+    )
+    # Either may be left out, neither may be null: the schema says number, not number-or-null.
+    target_um: float | SkipJsonSchema[None] = Field(
+        None, description="absolute target, um (within the soft limits: GET /config)"
+    )
+    by_um: float | SkipJsonSchema[None] = Field(
+        None, description="relative move from the current target, um (the soft limits apply)"
+    )
 
     @model_validator(mode="after")
     def exactly_one(self) -> MoveRequest:
@@ -31,29 +62,69 @@ class MoveAccepted(BaseModel):
 
 class JogStep(BaseModel):
     model_config = STRICT
-    step_um: Finite = Field(description="tweak step, um (relative move)")
+    step_um: float = Field(description="tweak step, um (a relative move; the soft limits apply)")
 
 
 class JogVelocity(BaseModel):
     model_config = STRICT
-    velocity_um_s: Finite = Field(description="continuous jog velocity, um/s; renew within 0.5 s")
+    velocity_um_s: float = Field(
+        ge=-MAX_JOG_UM_S,
+        le=MAX_JOG_UM_S,
+        description="continuous jog velocity, um/s; renew within 0.5 s; 0 stops",
+    )
 
 
 class ConfigPatch(BaseModel):
     model_config = STRICT
-    soft_min_um: Finite | None = None
-    soft_max_um: Finite | None = None
-    tolerance_nm: Finite | None = Field(None, ge=1.0, le=10_000.0)
-    move_timeout_s: Finite | None = Field(None, ge=0.5, le=120.0)
-    following_error_um: Finite | None = Field(None, ge=1.0, le=500.0)
+    soft_min_um: float | None = Field(None, description="um, within the sensor's range")
+    soft_max_um: float | None = Field(None, description="um, within the sensor's range")
+    tolerance_nm: float | None = Field(None, ge=1.0, le=10_000.0)
+    move_timeout_s: float | None = Field(None, ge=0.5, le=120.0)
+    following_error_um: float | None = Field(None, ge=1.0, le=500.0)
     controller: Literal["hybrid", "paper", "pid"] | None = None
+
+
+class ConfigView(BaseModel):
+    soft_min_um: float
+    soft_max_um: float
+    tolerance_nm: float
+    move_timeout_s: float
+    following_error_um: float
+    controller: str
+    sensor_min_um: float
+    sensor_max_um: float
 
 
 class FaultRequest(BaseModel):
     model_config = STRICT
-    fault: Literal[
-        "sensor_dropout", "sensor_out_of_range", "amplifier_overload", "pzt_open_circuit"
-    ]
+    fault: FAULTS
+
+
+class Status(BaseModel):
+    status: str
+
+
+class LeaseView(BaseModel):
+    holder: str | None = Field(description="the holder's display name (X-Client-Id), or null")
+    since_s: float | None = Field(description="s since the lease was taken")
+    since_wall: float | None = Field(description="when it was taken, Unix time, s")
+    yours: bool = Field(description="the request carried the holder's lease token")
+
+
+class LeaseGranted(LeaseView):
+    lease_token: str = Field(description="send it as X-Lease-Token with every command")
+
+
+class MoveView(BaseModel):
+    move_id: str
+    axis: str
+    status: str
+    target_um: float
+    start_um: float | None
+    client: str
+    reason: str | None
+    command_latency_ms: float | None
+    metrics: dict[str, Any] | None
 
 
 class State(BaseModel):
@@ -74,3 +145,20 @@ class State(BaseModel):
     seq: int
     lag_ms: float | None
     overruns: int
+
+
+class RunInfo(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    run_id: str
+    status: Literal["recording", "complete", "interrupted"]
+    bytes: int = Field(description="size of its telemetry.csv, bytes")
+    samples: int = Field(description="1 kHz samples written")
+
+
+class Scene(BaseModel):
+    viser_port: int | None
+
+
+class TelemetryClients(BaseModel):
+    messages_published: int
+    clients: list[dict[str, Any]]

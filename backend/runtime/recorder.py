@@ -163,6 +163,21 @@ class Recorder:
         for stream in self._streams.values():
             stream.end()
 
+    def runs(self) -> list[dict[str, Any]]:
+        """Every run in the data directory, oldest first; those open now say "recording"
+        (with the samples written so far)."""
+        open_runs = {
+            run["run_id"]: dict(run)
+            for run in (stream.run for stream in list(self._streams.values()))
+            if run is not None
+        }
+        return [
+            info | open_runs[info["run_id"]] | {"status": "recording"}
+            if info["run_id"] in open_runs
+            else info
+            for info in list_runs(self.runs_dir.parent)
+        ]
+
     def move_finished(self, move: MoveRecord) -> None:
         """Called from an axis's event pump; the metrics are computed here, off that thread."""
         self._finished.put(move)

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import threading
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -20,13 +19,13 @@ from backend.control.tunings import CONTROLLER_NAMES
 from backend.runtime.audit import AuditLog
 from backend.runtime.axis import Axis, MoveRecord, NoAnswer
 from backend.runtime.commands import ServoConfig
-from backend.runtime.recorder import Recorder, list_runs
+from backend.runtime.lease import Caller, ControlLease, Refused
+from backend.runtime.recorder import Recorder
 from backend.runtime.servo import um
 from backend.runtime.worker import Ready, StageSpec
 
 SOFT_MARGIN_M = 5e-6
 MAX_JOG_SPEED_M_S = 5e-3
-LEASE_IDLE_S = 300.0
 __all__ = ["AxisSpec", "ConsoleService", "InvalidInput", "NoAnswer", "Refused"]
 
 
@@ -38,10 +37,6 @@ class InvalidInput(ValueError):  # noqa: N818 - an HTTP 422, named as users see 
         super().__init__(message)
 
 
-class Refused(RuntimeError):  # noqa: N818 - an HTTP 409
-    """A command refused by state (fault, e-stop, another client holds control)."""
-
-
 @dataclass(frozen=True, slots=True)
 class AxisSpec:
     """What the console needs to bring up one axis."""
@@ -50,13 +45,6 @@ class AxisSpec:
     stage: StageSpec
     sensor_range_m: tuple[float, float]
     config: ServoConfig | None = None  # None: the soft limits 5 um inside the sensor's range
-
-
-@dataclass(slots=True)
-class Lease:
-    holder: str | None = None
-    since_wall: float = 0.0
-    last_used_wall: float = 0.0
 
 
 class ConsoleService:
@@ -79,8 +67,7 @@ class ConsoleService:
                 self._write_replay,
             )
         self.first = self.axes[first.name]
-        self.lease = Lease()
-        self._lock = threading.Lock()
+        self.lease = ControlLease(self.audit)
         self.started_wall = time.time()
         self.ready: dict[str, Ready] = {}
 
@@ -122,51 +109,14 @@ class ConsoleService:
         self.audit.record("server", "simulator stall", "replay written", axis=axis, path=str(path))
 
     # --- lease -------------------------------------------------------------------------------
-    def _check_lease(self, client: str) -> None:
-        now = time.time()
-        with self._lock:
-            lease = self.lease
-            if lease.holder is not None and now - lease.last_used_wall > LEASE_IDLE_S:
-                self.audit.record(lease.holder, "lease expired", "released")
-                lease.holder = None
-            if lease.holder is None:
-                lease.holder, lease.since_wall = client, now
-                self.audit.record(client, "lease acquire", "ok", implicit=True)
-            elif lease.holder != client:
-                raise Refused(
-                    f"control is held by {lease.holder!r}; take it over with "
-                    "POST /api/v1/lease/takeover"
-                )
-            lease.last_used_wall = now
+    def acquire(self, caller: Caller, takeover: bool = False) -> dict[str, Any]:
+        return self.lease.acquire(caller, takeover)
 
-    def acquire(self, client: str, takeover: bool = False) -> dict[str, Any]:
-        now = time.time()
-        with self._lock:
-            lease = self.lease
-            if lease.holder not in (None, client) and not takeover:
-                self.audit.record(client, "lease acquire", f"refused: held by {lease.holder}")
-                raise Refused(f"control is held by {lease.holder!r}")
-            previous = lease.holder
-            lease.holder, lease.since_wall, lease.last_used_wall = client, now, now
-        self.audit.record(
-            client, "lease takeover" if takeover else "lease acquire", "ok", previous=previous
-        )
-        return self.lease_info()
+    def release(self, caller: Caller) -> dict[str, Any]:
+        return self.lease.release(caller)
 
-    def release(self, client: str) -> dict[str, Any]:
-        with self._lock:
-            if self.lease.holder not in (None, client):
-                raise Refused(f"control is held by {self.lease.holder!r}, not by {client!r}")
-            self.lease.holder = None
-        self.audit.record(client, "lease release", "ok")
-        return self.lease_info()
-
-    def lease_info(self) -> dict[str, Any]:
-        lease = self.lease
-        return {
-            "holder": lease.holder,
-            "since_s": (time.time() - lease.since_wall) if lease.holder else None,
-        }
+    def lease_info(self, caller: Caller | None = None) -> dict[str, Any]:
+        return self.lease.info(caller)
 
     # --- commands ----------------------------------------------------------------------------
     @staticmethod
@@ -179,18 +129,18 @@ class ConsoleService:
                 f"{um(cfg.soft_min_m):g} to {um(cfg.soft_max_m):g} um",
             )
 
-    def _check_state(self, axis: Axis, client: str, command: str) -> None:
+    def _check_state(self, axis: Axis, caller: Caller, command: str) -> None:
         state = axis.state()
         if state.mode.latched:
             reason = state.fault or state.mode
-            self.audit.record(client, command, f"refused: {state.mode}", axis=axis.name)
+            self.audit.record(caller.name, command, f"refused: {state.mode}", axis=axis.name)
             raise Refused(
                 f"axis {axis.name} is in {state.mode} ({reason}); POST /api/v1/reset first"
             )
 
     def move(
         self,
-        client: str,
+        caller: Caller,
         target_um: float | None,
         by_um: float | None,
         field: str = "target_um",
@@ -208,11 +158,11 @@ class ConsoleService:
             target_m = um(base_m) * 1e-6 + by_um * 1e-6
             field = "by_um" if field == "target_um" else field
         self._check_limits(axis, field, target_m)
-        self._check_state(axis, client, "move")
-        self._check_lease(client)
-        record = axis.move(target_m, client)
+        self._check_state(axis, caller, "move")
+        self.lease.check(caller, "move")
+        record = axis.move(target_m, caller.name)
         self.audit.record(
-            client,
+            caller.name,
             "move",
             "accepted",
             axis=axis.name,
@@ -221,58 +171,60 @@ class ConsoleService:
         )
         return record
 
-    def jog_velocity(self, client: str, velocity_um_s: float, axis_name: str | None = None) -> None:
+    def jog_velocity(
+        self, caller: Caller, velocity_um_s: float, axis_name: str | None = None
+    ) -> None:
         if abs(velocity_um_s) > MAX_JOG_SPEED_M_S * 1e6:
             raise InvalidInput(
                 "velocity_um_s", f"velocity_um_s must be within +/-{MAX_JOG_SPEED_M_S * 1e6:g} um/s"
             )
         axis = self.axis(axis_name)
-        self._check_state(axis, client, "jog")
-        self._check_lease(client)
+        self._check_state(axis, caller, "jog")
+        self.lease.check(caller, "jog")
         axis.jog(velocity_um_s * 1e-6)
 
-    def jog_stop(self, client: str, axis_name: str | None = None) -> None:
+    def jog_stop(self, caller: Caller, axis_name: str | None = None) -> None:
         self.axis(axis_name).jog_stop()
-        self.audit.record(client, "jog stop", "accepted")
+        self.audit.record(caller.name, "jog stop", "accepted")
 
-    def stop(self, client: str, axis_name: str | None = None) -> None:
+    def stop(self, caller: Caller, axis_name: str | None = None) -> None:
         """Halt and hold. A safety command: any client, lease or not; every axis unless one
         is named."""
         axes = self.axes.values() if axis_name is None else [self.axis(axis_name)]
         for axis in axes:
             axis.stop()
-        self.audit.record(client, "stop", "accepted", axis=axis_name or "all")
+        self.audit.record(caller.name, "stop", "accepted", axis=axis_name or "all")
 
-    def estop(self, client: str) -> None:
+    def estop(self, caller: Caller) -> None:
         """Both drives of every axis to zero, latched. Any client, lease or not."""
         for axis in self.axes.values():
             axis.estop()
-        self.audit.record(client, "estop", "accepted")
+        self.audit.record(caller.name, "estop", "accepted")
 
-    def reset(self, client: str, axis_name: str | None = None) -> dict[str, Any]:
+    def reset(self, caller: Caller, axis_name: str | None = None) -> dict[str, Any]:
         """Clear a fault or an e-stop: 409 with the reason when the stage still reports it."""
-        self._check_lease(client)
+        self.lease.check(caller, "reset")
         axes = self.axes.values() if axis_name is None else [self.axis(axis_name)]
         results = {}
         for axis in axes:
             answer = axis.reset()
             results[axis.name] = answer
             if not answer.ok:
-                self.audit.record(client, "reset", f"refused: {answer.reason}", axis=axis.name)
+                self.audit.record(caller.name, "reset", f"refused: {answer.reason}", axis=axis.name)
                 raise Refused(f"axis {axis.name}: {answer.reason}")
-        self.audit.record(client, "reset", "ok", axis=axis_name or "all")
+        self.audit.record(caller.name, "reset", "ok", axis=axis_name or "all")
         return {"status": str(results[self.first.name].mode if axis_name is None else answer.mode)}
 
-    def inject_fault(self, client: str, fault: str, axis_name: str | None = None) -> None:
+    def inject_fault(self, caller: Caller, fault: str, axis_name: str | None = None) -> None:
         self.axis(axis_name).inject(fault)
-        self.audit.record(client, "inject fault", "accepted", fault=fault)
+        self.audit.record(caller.name, "inject fault", "accepted", fault=fault)
 
-    def clear_faults(self, client: str, axis_name: str | None = None) -> None:
+    def clear_faults(self, caller: Caller, axis_name: str | None = None) -> None:
         self.axis(axis_name).clear_faults()
-        self.audit.record(client, "clear faults", "ok")
+        self.audit.record(caller.name, "clear faults", "ok")
 
     def update_config(
-        self, client: str, changes: dict[str, Any], axis_name: str | None = None
+        self, caller: Caller, changes: dict[str, Any], axis_name: str | None = None
     ) -> dict[str, Any]:
         axis = self.axis(axis_name)
         cfg = axis.config
@@ -294,7 +246,7 @@ class ConsoleService:
             raise InvalidInput(
                 "controller", f"controller must be one of {', '.join(CONTROLLER_NAMES)}"
             )
-        self._check_lease(client)
+        self.lease.check(caller, "config")
         new = replace(cfg, soft_min_m=lo, soft_max_m=hi)
         if "tolerance_nm" in changes:
             new = replace(new, tolerance_m=changes["tolerance_nm"] * 1e-9)
@@ -306,10 +258,10 @@ class ConsoleService:
             new = replace(new, controller=changes["controller"])
         answer = axis.configure(new)
         if not answer.ok:
-            self.audit.record(client, "config", f"refused: {answer.reason}", changes=changes)
+            self.audit.record(caller.name, "config", f"refused: {answer.reason}", changes=changes)
             raise Refused(str(answer.reason))
         self.recorder.set_tolerance(axis.name, new.tolerance_m)
-        self.audit.record(client, "config", "ok", axis=axis.name, changes=changes)
+        self.audit.record(caller.name, "config", "ok", axis=axis.name, changes=changes)
         return self.config(axis.name)
 
     def config(self, axis_name: str | None = None) -> dict[str, Any]:
@@ -387,7 +339,7 @@ class ConsoleService:
         }
 
     def runs(self) -> list[dict[str, Any]]:
-        return list_runs(self.data_dir)
+        return self.recorder.runs()
 
     def move_record(self, move_id: str, axis_name: str | None = None) -> MoveRecord | None:
         if axis_name is not None:

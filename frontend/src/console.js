@@ -17,6 +17,14 @@ const clientId = localStorage.getItem("piezo-client-id") ||
   `console-${Math.random().toString(16).slice(2, 8)}`;
 localStorage.setItem("piezo-client-id", clientId);
 $("client-id").textContent = clientId;
+// The control lease's token: the proof that this page holds control (the client id above is a
+// name only). Kept per tab, so a reload keeps control and another tab does not share it.
+let leaseToken = sessionStorage.getItem("piezo-lease-token");
+function keepLease(token) {
+  leaseToken = token;
+  if (token) sessionStorage.setItem("piezo-lease-token", token);
+  else sessionStorage.removeItem("piezo-lease-token");
+}
 
 function stepLabel(um) {
   return um < 1 ? `${Math.round(um * 1000)} nm` : um >= 1000 ? `${um / 1000} mm` : `${um} um`;
@@ -32,7 +40,14 @@ function headers() {
   const h = { "Content-Type": "application/json", "X-Client-Id": clientId };
   const token = $("token").value.trim();
   if (token) h.Authorization = `Bearer ${token}`;
+  if (leaseToken) h["X-Lease-Token"] = leaseToken;
   return h;
+}
+function socketUrl(path, params) {
+  const q = new URLSearchParams(params);
+  const token = $("token").value.trim();
+  if (token) q.set("token", token);
+  return `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}${API}${path}?${q}`;
 }
 
 function describe(detail) {
@@ -48,6 +63,8 @@ async function api(method, path, body) {
   const r = await fetch(API + path, { method, headers: headers(), body: body === undefined ? undefined : JSON.stringify(body) });
   let data = null;
   try { data = await r.json(); } catch (_) { /* empty body */ }
+  const granted = r.headers.get("X-Lease-Token") || (data && data.lease_token);
+  if (granted) keepLease(granted);
   if (!r.ok) {
     const text = data && data.detail !== undefined ? describe(data.detail) : `${r.status} ${r.statusText}`;
     throw new Error(text);
@@ -88,14 +105,17 @@ function jogPress(sign) {
 function startContinuous(sign) {
   if (!hold) return;
   const v = Math.min(stepUm() * 10, 5000) * sign;
-  const q = new URLSearchParams({ client: clientId });
-  const token = $("token").value.trim();
-  if (token) q.set("token", token);
-  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}${API}/ws/jog?${q}`);
+  const params = { client: clientId };
+  if (leaseToken) params.lease = leaseToken;
+  const ws = new WebSocket(socketUrl("/ws/jog", params));
   hold.socket = ws;
   const send = () => { if (ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify({ velocity_um_s: v })); };
   ws.onopen = () => { send(); hold && (hold.renew = setInterval(send, RENEW_MS)); };
-  ws.onmessage = (m) => { const d = JSON.parse(m.data); if (d.error) say(d.error); };
+  ws.onmessage = (m) => {
+    const d = JSON.parse(m.data);
+    if (d.lease_token) keepLease(d.lease_token);
+    if (d.error) say(d.error);
+  };
 }
 function abortJog() {
   // Stop and e-stop end a hold-to-jog for good: no tweak, no renewal that would restart it.
@@ -150,7 +170,7 @@ $("stop").onclick = stopNow;
 $("estop").onclick = () => { command("POST", "/estop"); abortJog(); };
 $("reset").onclick = () => command("POST", "/reset");
 $("lease-take").onclick = () => command("POST", "/lease/takeover");
-$("lease-release").onclick = () => command("DELETE", "/lease");
+$("lease-release").onclick = () => command("DELETE", "/lease").then((d) => { if (d) keepLease(null); });
 
 // --- status: telemetry WebSocket (fast) and GET /state (the rest) ---------------------------
 let latest = null;
@@ -174,12 +194,17 @@ function push(s) {
 
 let backoff = 250;
 function connect() {
-  const ws = new WebSocket(`${location.protocol === "https:" ? "wss" : "ws"}://${location.host}${API}/ws/telemetry`);
+  const ws = new WebSocket(socketUrl("/ws/telemetry", { ack: "1" }));
   ws.onopen = () => { backoff = 250; };
   ws.onmessage = (m) => {
     const samples = JSON.parse(m.data).samples;
     for (const s of samples) push(s);
-    if (samples.length) { latest = samples[samples.length - 1]; lastMessage = performance.now(); }
+    if (samples.length) {
+      latest = samples[samples.length - 1]; lastMessage = performance.now();
+      // Acknowledged once drawn into the history: a page that falls behind (a busy tab) gets
+      // the newest samples when it catches up, never a backlog of stale ones.
+      ws.send(JSON.stringify({ ack: latest.seq }));
+    }
   };
   ws.onclose = () => { setTimeout(connect, backoff); backoff = Math.min(backoff * 2, 3000); };
   ws.onerror = () => ws.close();
@@ -203,8 +228,11 @@ async function pollState() {
     $("fault").textContent = s.fault || "none";
     $("in-position").className = s.in_position ? "light on" : "light";
     $("in-position").dataset.on = s.in_position ? "1" : "0";
+    const asked = leaseToken;
     const lease = await api("GET", "/lease");
-    $("lease-holder").textContent = lease.holder ? (lease.holder === clientId ? `${lease.holder} (this console)` : lease.holder) : "free";
+    // Taken over, released elsewhere or expired: the token this page kept is void.
+    if (asked && asked === leaseToken && !lease.yours) keepLease(null);
+    $("lease-holder").textContent = lease.holder ? (lease.yours ? `${lease.holder} (this console)` : lease.holder) : "free";
   } catch (_) { /* the connection indicator says it */ }
 }
 setInterval(pollState, 200);

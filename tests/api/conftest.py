@@ -6,6 +6,7 @@ once it listens. Teardown sends SIGTERM and waits, and kills the process only if
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -98,10 +99,18 @@ class Server:
     def log(self) -> str:
         return f"stdout={''.join(self.stdout)!r} stderr={''.join(self.stderr)!r}"
 
-    def client(self, client_id: str | None = CLIENT_ID, **headers: str) -> httpx.Client:
+    def client(
+        self, client_id: str | None = CLIENT_ID, *, keep_lease: bool = True, **headers: str
+    ) -> httpx.Client:
+        """An HTTP client of the API as client_id. With keep_lease, it does what the page and
+        the Python client do: keeps the lease token the server grants (X-Lease-Token in an
+        answer, or lease_token in a body) and sends it with every later request."""
         if client_id is not None:
             headers["X-Client-Id"] = client_id
-        return httpx.Client(base_url=f"{self.base_url}/api/v1", headers=headers, timeout=10.0)
+        client = httpx.Client(base_url=f"{self.base_url}/api/v1", headers=headers, timeout=10.0)
+        if keep_lease:
+            client.event_hooks["response"] = [lambda r: _keep_lease(client, r)]
+        return client
 
     @property
     def running(self) -> bool:
@@ -137,6 +146,16 @@ class Server:
         path = self.data_dir / "audit.jsonl"
         lines = path.read_text(encoding="utf-8").splitlines()
         return [json.loads(line) for line in lines if line.strip()]
+
+
+def _keep_lease(client: httpx.Client, response: httpx.Response) -> None:
+    token = response.headers.get("x-lease-token")
+    if token is None and response.request.url.path.endswith("/lease"):
+        response.read()
+        with contextlib.suppress(ValueError):
+            token = response.json().get("lease_token")
+    if token:
+        client.headers["X-Lease-Token"] = token
 
 
 # --- helpers the tests share ------------------------------------------------------------------
@@ -242,6 +261,8 @@ def shared_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
 def api(shared_server: Server) -> Iterator[httpx.Client]:
     """A client of the shared server (as 'operator'), the stage at rest and the default config."""
     with shared_server.client() as client:
+        # Each test's client is a console of its own: it takes the lease from the last one.
+        assert client.post("/lease/takeover").status_code == 200
         bring_to_rest(client)
         defaults = {"soft_min_um": -5.0, "soft_max_um": 485.0, "tolerance_nm": 10.0}
         response = client.patch("/config", json=defaults)

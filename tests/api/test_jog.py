@@ -83,7 +83,8 @@ def test_jog_over_the_websocket_stops_when_the_socket_closes(
     move_and_settle(api, target_um=100.0)
     start = get_state(api)["position_um"]
     audit_before = len(shared_server.audit())
-    url = f"{shared_server.ws_url}/api/v1/ws/jog?client={CLIENT_ID}"
+    lease = api.headers["X-Lease-Token"]  # the page sends the lease token it holds
+    url = f"{shared_server.ws_url}/api/v1/ws/jog?client={CLIENT_ID}&lease={lease}"
     with connect(url, open_timeout=10) as ws:
         end = time.monotonic() + 1.0
         while time.monotonic() < end:

@@ -16,7 +16,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.api.conftest import REPO, Server, get_state
+from tests.api.conftest import REPO, Server, get_state, move, wait_for_move
 
 COLUMNS = {"t_s", "target_um", "position_um", "vcm_voltage_v", "pzt_voltage_v", "mode"}
 
@@ -133,3 +133,32 @@ def test_serving_a_network_address_without_a_token_exits_2_before_binding(
     lines = stderr.strip().splitlines()
     assert len(lines) == 1 and "token" in lines[0] and "0.0.0.0" in lines[0], stderr
     assert not data_dir.exists()  # nothing written
+
+
+def test_a_run_being_recorded_says_so_and_downloads_while_it_grows(server: Server) -> None:
+    with server.client() as api:
+        moving = move(api, target_um=450.0)
+        deadline = time.monotonic() + 2.0
+        while not (runs := api.get("/runs").json()):  # the recorder looks a few times a second
+            assert time.monotonic() < deadline, "no run listed 2 s into a move"
+            time.sleep(0.02)
+        assert runs[-1]["status"] == "recording", runs
+        # Downloads while the recorder appends: each one whole rows, as long as it says.
+        while api.get(f"/moves/{moving}").json()["status"] in ("queued", "moving"):
+            partial = api.get(f"/runs/{runs[-1]['run_id']}/telemetry.csv")
+            assert partial.status_code == 200
+            assert partial.headers["content-type"].startswith("text/csv")
+            assert int(partial.headers["content-length"]) == len(partial.content)
+            lines = partial.text.split("\n")
+            assert lines[0].startswith("seq,t_s,") and lines[-1] == ""
+            width = lines[0].count(",")
+            assert all(line.count(",") == width for line in lines[1:-1])
+        assert wait_for_move(api, moving)["status"] == "settled"
+        deadline = time.monotonic() + 10.0
+        while api.get("/runs").json()[-1]["status"] == "recording":
+            assert time.monotonic() < deadline, "the run never ended"
+            time.sleep(0.1)
+        done = api.get("/runs").json()[-1]
+        assert done["status"] == "complete" and done["samples"] > 500
+        whole = api.get(f"/runs/{done['run_id']}/telemetry.csv").text
+        assert len(whole.splitlines()) == done["samples"] + 1

@@ -380,13 +380,17 @@ def scene_picture(page: Page) -> NDArray[np.int16]:
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int16)
 
 
-def pzt_block_x(picture: NDArray[np.int16]) -> float:
-    """The mean column of the PZT block's orange pixels (the left edge, where viser's orange
+def pzt_columns(picture: NDArray[np.int16]) -> NDArray[np.int64]:
+    """The columns of the PZT block's orange pixels (the left edge, where viser's orange
     software-rendering notice bar sits, excluded)."""
     r, g, b = picture[..., 0], picture[..., 1], picture[..., 2]
     orange = (r > 140) & (g > 60) & (g < 150) & (b < 100) & (r - b > 90)
     orange[:, :40] = False
-    columns = np.nonzero(orange)[1]
+    return np.nonzero(orange)[1]
+
+
+def pzt_block_x(picture: NDArray[np.int16]) -> float:
+    columns = pzt_columns(picture)
     assert columns.size > 20, f"the PZT block is not in the scene ({columns.size} orange pixels)"
     return float(columns.mean())
 
@@ -405,10 +409,11 @@ def test_the_3d_scene_renders_and_the_table_moves_with_the_stage(
         page.goto(server.url)
         console.wait_live()
         page.frame_locator('[data-testid="scene"]').locator("canvas").first.wait_for()
-        # Wait for the stage's parts to be drawn: many distinct colours, not a blank canvas.
+        # Wait for the stage's parts to be drawn: many distinct colours, not a blank canvas,
+        # and the PZT block among them (on a busy machine the parts arrive one by one).
         deadline = time.monotonic() + 60.0
         before = scene_picture(page)
-        while len(np.unique(before.reshape(-1, 3), axis=0)) < 200:
+        while len(np.unique(before.reshape(-1, 3), axis=0)) < 200 or pzt_columns(before).size < 20:
             assert time.monotonic() < deadline, "the 3D canvas stayed blank for 60 s"
             time.sleep(0.5)
             before = scene_picture(page)
@@ -425,5 +430,48 @@ def test_the_3d_scene_renders_and_the_table_moves_with_the_stage(
         shift = pzt_block_x(after) - pzt_block_x(before)
         assert shift > 10.0, f"the table did not visibly move: the PZT block moved {shift:.1f} px"
         assert not console.page_errors, f"uncaught script errors: {console.page_errors}"
+    finally:
+        context.close()
+
+
+# --- the control lease between two pages ---------------------------------------------------------
+def test_a_second_page_is_refused_until_it_takes_over_and_then_the_first_is(
+    console: Console, browser: Browser, server: Server, screenshots: Path
+) -> None:
+    """Each page proves control with the lease token it was given, not with its name: page B's
+    move is refused naming page A until B takes over; then A's is refused naming B."""
+    console.wait_live()
+    move_and_hold(console, 50.0)
+    a_name = console.text("client-id")
+    expect(console.testid("lease-holder")).to_have_text(f"{a_name} (this console)")
+    context = browser.new_context(viewport={"width": 1400, "height": 1000})
+    try:
+        other = Console(context.new_page(), server, screenshots, "second-page")
+        other.page.goto(server.url)
+        other.wait_live()
+        b_name = other.text("client-id")
+        assert b_name != a_name
+        expect(other.testid("lease-holder")).to_have_text(a_name)
+        other.move_to("80")
+        expect(other.testid("message")).to_contain_text(f"another console has control: '{a_name}'")
+        for s in samples(console, 0.3):
+            assert abs(float(s["target-readout"]) - 50.0) < 1e-3, s
+        other.screenshot("refused")
+
+        other.testid("lease-take").click()
+        expect(other.testid("lease-holder")).to_have_text(f"{b_name} (this console)")
+        expect(console.testid("lease-holder")).to_have_text(b_name)
+        move_and_hold(other, 80.0)
+        console.move_to("20")
+        expect(console.testid("message")).to_contain_text(f"'{b_name}'")
+        console.screenshot("taken-over")
+        # Stop is anyone's: page A may stop page B's move.
+        other.move_to("450")
+        other.wait_mode("rough", timeout_s=5.0)
+        console.testid("stop-button").click()
+        other.wait_rest()
+        # Halted and holding where it came to rest, not at the far target.
+        assert other.text("target-readout") != "450.000"
+        assert not other.page_errors, other.page_errors
     finally:
         context.close()

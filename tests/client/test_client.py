@@ -90,8 +90,19 @@ def test_another_client_holding_the_lease_raises_conflict_naming_the_holder(
         assert caught.value.status_code == 409
         assert "python-client" in str(caught.value)
         other.acquire(takeover=True)
-        assert other.lease()["holder"] == "second-operator"
-        other.release()
+        assert other.lease()["holder"] == "second-operator" and other.lease()["yours"]
+        assert console.lease()["yours"] is False
+        with pytest.raises(ConflictError, match="second-operator"):
+            console.move(target_um=10.0)
+        # A client named like the holder is not the holder: the lease token is the proof.
+        with (
+            ConsoleClient(server.base_url, client_id="second-operator") as namesake,
+            pytest.raises(ConflictError),
+        ):
+            namesake.move(target_um=10.0)
+        assert other.move(target_um=12.0)["settled"] is True
+    # Closing the client gave the lease back.
+    assert console.lease()["holder"] is None
 
 
 def test_estop_latches_until_reset(console: ConsoleClient) -> None:
@@ -161,12 +172,15 @@ def test_telemetry_streams_samples_with_consecutive_seq(console: ConsoleClient) 
 
 def test_a_token_server_raises_auth_error_without_the_token(token_server: Server) -> None:
     with ConsoleClient(token_server.base_url) as anonymous:
-        assert anonymous.state()["mode"] == "idle"  # reading needs no token
-        with pytest.raises(AuthError) as caught:
-            anonymous.move(target_um=10.0)
-        assert caught.value.status_code == 401 and "token" in str(caught.value)
+        for call in (anonymous.state, lambda: anonymous.move(target_um=10.0)):
+            with pytest.raises(AuthError) as caught:
+                call()
+            assert caught.value.status_code == 401 and "token" in str(caught.value)
     with ConsoleClient(token_server.base_url, token="s3cret") as client:
+        assert client.state()["mode"] == "idle"  # nothing moved
         assert abs(client.move(target_um=10.0)["final_error_nm"]) <= TOLERANCE_NM
+        samples = itertools.islice(client.telemetry(), 50)  # the token goes to the socket too
+        assert len(list(samples)) == 50
 
 
 def test_an_unreachable_console_raises_console_error() -> None:

@@ -4,6 +4,7 @@ each works the first time (no lease left held by the one before) and reports wha
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -26,9 +27,17 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     server.terminate()
 
 
-def run(args: list[str], cwd: Path, timeout_s: float = 120.0) -> subprocess.CompletedProcess[str]:
+def run(
+    args: list[str], cwd: Path, timeout_s: float = 120.0, env: dict[str, str] | None = None
+) -> subprocess.CompletedProcess[str]:
     result = subprocess.run(
-        args, cwd=cwd, capture_output=True, text=True, timeout=timeout_s, check=False
+        args,
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        check=False,
+        env=None if env is None else {**os.environ, **env},
     )
     assert result.returncode == 0, f"{args} exited {result.returncode}: {result.stderr}"
     return result
@@ -88,3 +97,18 @@ def test_the_curl_example_moves_and_downloads_the_run(server: Server, tmp_path: 
     assert csv[0].startswith("seq,t_s,target_um,position_um") and len(csv) > 100
     assert abs(float(csv[-1].split(",")[3]) - 59.95) <= TOLERANCE_NM * 1e-3
     assert lease_holder(server) is None
+
+
+def test_the_curl_example_works_with_a_token(tmp_path: Path) -> None:
+    """Reads and commands both carry the token, and the lease token goes with the commands."""
+    if shutil.which("curl") is None:
+        pytest.skip("curl is not installed")
+    server = Server(tmp_path / "data", "--no-viser", "--token", "t0ken")
+    try:
+        script = ["bash", str(EXAMPLES / "curl.sh"), server.base_url, "30"]
+        stdout = run(script, tmp_path, env={"PIEZO_CONSOLE_TOKEN": "t0ken"}).stdout
+        assert stdout.count('"status":"settled"') == 2, stdout
+        refused = subprocess.run(script, cwd=tmp_path, capture_output=True, text=True, check=False)
+        assert refused.returncode != 0 and "401" in refused.stderr
+    finally:
+        server.terminate()

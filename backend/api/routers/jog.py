@@ -1,56 +1,89 @@
-from __future__ import annotations
+"""Continuous jog over HTTP and the hold-to-jog WebSocket (with Stop and E-STOP on it too)."""
 
-import json
+from __future__ import annotations
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 from pydantic import ValidationError
 
-from backend.api.deps import AuthDep, ClientDep, ServiceDep
-from backend.api.schemas import JogVelocity
+from backend.api.deps import AuthDep, CallerDep, ServiceDep, client_name, ws_token_ok
+from backend.api.errors import responses
+from backend.api.schemas import JogVelocity, Status
+from backend.api.wsinput import receive_json
+from backend.runtime.lease import Caller
 from backend.runtime.service import InvalidInput, Refused
 
 router = APIRouter(tags=["jog"])
 
 
-@router.post("/jog/continuous", status_code=status.HTTP_202_ACCEPTED, dependencies=[AuthDep])
-def jog_continuous(body: JogVelocity, service: ServiceDep, client: ClientDep) -> dict[str, str]:
+@router.post(
+    "/jog/continuous",
+    status_code=status.HTTP_202_ACCEPTED,
+    dependencies=[AuthDep],
+    response_model=Status,
+    responses=responses(409, 422),
+)
+def jog_continuous(body: JogVelocity, service: ServiceDep, caller: CallerDep) -> dict[str, str]:
     """Jog at velocity_um_s; it stops by itself unless renewed within 0.5 s."""
-    service.jog_velocity(client, body.velocity_um_s)
+    service.jog_velocity(caller, body.velocity_um_s)
     return {"status": "jogging" if body.velocity_um_s else "stopping"}
 
 
-@router.post("/jog/stop", status_code=status.HTTP_202_ACCEPTED, dependencies=[AuthDep])
-def jog_stop(service: ServiceDep, client: ClientDep) -> dict[str, str]:
-    service.jog_stop(client)
+@router.post(
+    "/jog/stop",
+    status_code=status.HTTP_202_ACCEPTED,
+    dependencies=[AuthDep],
+    response_model=Status,
+    responses=responses(),
+)
+def jog_stop(service: ServiceDep, caller: CallerDep) -> dict[str, str]:
+    """End a continuous jog (any client: a stop)."""
+    service.jog_stop(caller)
     return {"status": "stopping"}
 
 
 @router.websocket("/ws/jog")
 async def jog_socket(websocket: WebSocket) -> None:
     """Hold-to-jog: send {"velocity_um_s": v} at least every 0.5 s; the jog stops when the
-    messages stop or the socket closes. Replies {"ok": true} or {"error": "..."}."""
+    messages stop or the socket closes. {"command": "stop"} and {"command": "estop"} work for
+    anyone, lease or not. Replies {"ok": true} (with "lease_token" when the lease was taken)
+    or {"error": "..."}. Query: token (the console's), lease (the lease token), client (a
+    display name). Binary, oversized or malformed frames close the socket with 1003, 1009 or
+    1007 and the reason."""
     service = websocket.app.state.console
-    token = websocket.app.state.token
-    given = websocket.query_params.get("token")
-    if token is not None and given != token:
+    params = websocket.query_params
+    if not ws_token_ok(websocket):
         await websocket.close(code=4401, reason="missing or wrong token")
         return
-    client = (
-        websocket.query_params.get("client") or f"ws@{websocket.client.host}"
-        if websocket.client
-        else "ws"
-    )
+    peer = websocket.client.host if websocket.client else "unknown"
+    name, _ = client_name(params.get("client"), f"ws@{peer}")
+    granted: list[str] = []
+    caller = Caller(name, params.get("lease") or None, granted.append)
     await websocket.accept()
     try:
         while True:
-            text = await websocket.receive_text()
-            try:
-                body = JogVelocity.model_validate(json.loads(text))
-                service.jog_velocity(client, body.velocity_um_s)
+            data = await receive_json(websocket)
+            if data is None:
+                return
+            command = data.get("command") if isinstance(data, dict) else None
+            if command == "estop":
+                service.estop(caller)
                 await websocket.send_json({"ok": True})
-            except (ValidationError, json.JSONDecodeError, InvalidInput, Refused) as exc:
+                continue
+            if command == "stop":
+                service.stop(caller)
+                await websocket.send_json({"ok": True})
+                continue
+            try:
+                body = JogVelocity.model_validate(data)
+                service.jog_velocity(caller, body.velocity_um_s)
+            except (ValidationError, InvalidInput, Refused) as exc:
                 await websocket.send_json({"error": str(exc)})
+                continue
+            reply: dict[str, object] = {"ok": True}
+            if granted:
+                reply["lease_token"] = granted.pop()
+            await websocket.send_json(reply)
     except WebSocketDisconnect:
         pass
     finally:
-        service.jog_stop(client)
+        service.jog_stop(caller)

@@ -1,13 +1,28 @@
+"""Moves: absolute or relative, a tweak, and a move's record."""
+
 from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, status
+from fastapi import APIRouter, HTTPException, Path, status
 
-from backend.api.deps import AuthDep, ClientDep, ServiceDep
-from backend.api.schemas import JogStep, MoveAccepted, MoveRequest
+from backend.api.deps import AuthDep, CallerDep, ReadDep, ServiceDep
+from backend.api.errors import responses
+from backend.api.schemas import JogStep, MoveAccepted, MoveRequest, MoveView
 
 router = APIRouter(tags=["moves"])
+MoveId = Path(max_length=64, description="as POST /move returned it")
+# The move a 202 started, for generated clients and stateful fuzzers: its record is here.
+FOLLOW: dict[int | str, dict[str, Any]] = {
+    202: {
+        "links": {
+            "GetMove": {
+                "operationId": "get_move",
+                "parameters": {"move_id": "$response.body#/move_id"},
+            }
+        }
+    }
+}
 
 
 @router.post(
@@ -15,10 +30,12 @@ router = APIRouter(tags=["moves"])
     status_code=status.HTTP_202_ACCEPTED,
     response_model=MoveAccepted,
     dependencies=[AuthDep],
+    responses={**responses(409, 422), **FOLLOW},
 )
-def move(body: MoveRequest, service: ServiceDep, client: ClientDep) -> dict[str, str]:
-    """Move to target_um, or by by_um from the current target. Returns at once with a move_id."""
-    record = service.move(client, body.target_um, body.by_um)
+def move(body: MoveRequest, service: ServiceDep, caller: CallerDep) -> dict[str, str]:
+    """Move to target_um, or by by_um from the current target. Returns at once with a move_id.
+    422 when the target lies outside the soft limits (PATCH /config sets them)."""
+    record = service.move(caller, body.target_um, body.by_um)
     return {"move_id": record.move_id}
 
 
@@ -27,16 +44,23 @@ def move(body: MoveRequest, service: ServiceDep, client: ClientDep) -> dict[str,
     status_code=status.HTTP_202_ACCEPTED,
     response_model=MoveAccepted,
     dependencies=[AuthDep],
+    responses={**responses(409, 422), **FOLLOW},
 )
-def jog_step(body: JogStep, service: ServiceDep, client: ClientDep) -> dict[str, str]:
-    """A tweak: a relative move of step_um."""
-    record = service.move(client, None, body.step_um, field="step_um")
+def jog_step(body: JogStep, service: ServiceDep, caller: CallerDep) -> dict[str, str]:
+    """A tweak: a relative move of step_um (the soft limits apply)."""
+    record = service.move(caller, None, body.step_um, field="step_um")
     return {"move_id": record.move_id}
 
 
-@router.get("/moves/{move_id}")
-def get_move(move_id: str, service: ServiceDep) -> dict[str, Any]:
-    """A move's status and, once finished, its metrics (spec/metrics.md)."""
+@router.get(
+    "/moves/{move_id}",
+    operation_id="get_move",
+    dependencies=[ReadDep],
+    response_model=MoveView,
+    responses=responses(404, 422),
+)
+def get_move(service: ServiceDep, move_id: str = MoveId) -> dict[str, Any]:
+    """A move's status and, once finished, its metrics (settle_s, final_error_nm, ...)."""
     record = service.move_record(move_id)
     if record is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no move {move_id!r}")

@@ -1,28 +1,82 @@
 from __future__ import annotations
 
+import os
 import re
+from collections.abc import Iterator
+from pathlib import Path as PathType
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, status
-from fastapi.responses import FileResponse
+from fastapi import APIRouter, HTTPException, Path, status
+from fastapi.responses import StreamingResponse
 
-from backend.api.deps import ServiceDep
+from backend.api.deps import ReadDep, ServiceDep
+from backend.api.errors import responses
+from backend.api.schemas import RunInfo
 
 router = APIRouter(tags=["runs"])
 RUN_ID = re.compile(r"^[0-9]{8}-[0-9]{6}-[0-9]{3,}$")
 
 
-@router.get("/runs")
+@router.get("/runs", dependencies=[ReadDep], response_model=list[RunInfo], responses=responses())
 def runs(service: ServiceDep) -> list[dict[str, Any]]:
-    """Every recorded motion, oldest first; an interrupted run's status says so."""
+    """Every recorded motion, oldest first: "recording" while it is, "complete", or
+    "interrupted" (the server stopped before the run ended: a crash or a kill)."""
     return service.runs()
 
 
-@router.get("/runs/{run_id}/telemetry.csv")
-def telemetry_csv(run_id: str, service: ServiceDep) -> FileResponse:
+@router.get(
+    "/runs/{run_id}/telemetry.csv",
+    dependencies=[ReadDep],
+    response_class=StreamingResponse,
+    responses={
+        **responses(404, 422),
+        200: {
+            "description": "The run's 1 kHz telemetry, one row per sample (while it records:"
+            " the rows written so far)",
+            "content": {"text/csv": {"schema": {"type": "string"}}},
+        },
+    },
+)
+def telemetry_csv(service: ServiceDep, run_id: str = Path(max_length=64)) -> StreamingResponse:
     if not RUN_ID.match(run_id):
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no run {run_id!r}")
     path = service.data_dir / "runs" / run_id / "telemetry.csv"
-    if not path.is_file():
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no run {run_id!r}")
-    return FileResponse(path, media_type="text/csv", filename=f"{run_id}.csv")
+    try:
+        size = whole_rows(path)
+    except FileNotFoundError:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no run {run_id!r}") from None
+    return StreamingResponse(
+        _read(path, size),
+        media_type="text/csv",
+        headers={
+            "Content-Length": str(size),
+            "Content-Disposition": f'attachment; filename="{run_id}.csv"',
+        },
+    )
+
+
+CHUNK = 256 * 1024
+
+
+def whole_rows(path: PathType) -> int:
+    """The bytes of the file up to its last complete row: a run still recording grows while it
+    is sent, and its last row may be half written."""
+    with path.open("rb") as f:
+        size = f.seek(0, os.SEEK_END)
+        start = max(0, size - CHUNK)
+        f.seek(start)
+        tail = f.read(size - start)
+    end = tail.rfind(b"\n")
+    return start + end + 1 if end >= 0 else 0
+
+
+def _read(path: PathType, size: int) -> Iterator[bytes]:
+    """The first size bytes, in chunks (starlette runs this iterator in a worker thread)."""
+    with path.open("rb") as f:
+        left = size
+        while left > 0:
+            chunk = f.read(min(CHUNK, left))
+            if not chunk:
+                return
+            left -= len(chunk)
+            yield chunk

@@ -4,19 +4,21 @@ from typing import Any
 
 from fastapi import APIRouter
 
-from backend.api.deps import ServiceDep
+from backend.api.deps import ReadDep, ServiceDep
+from backend.api.errors import responses
 from backend.api.schemas import State
 
 router = APIRouter(tags=["state"])
 
 
-@router.get("/state", response_model=State)
+@router.get("/state", dependencies=[ReadDep], response_model=State, responses=responses())
 def state(service: ServiceDep) -> dict[str, Any]:
-    """The latest 1 kHz sample: mode, position, target, error, drives, fault, stage time."""
+    """The latest 1 kHz sample: mode, position, target, error, drives, fault, stage time. Valid
+    in every mode: unknown numbers are null."""
     return service.state()
 
 
-@router.get("/diagnostics")
+@router.get("/diagnostics", dependencies=[ReadDep], responses=responses())
 def diagnostics(service: ServiceDep) -> dict[str, Any]:
     """The control loop's timing and health: lateness of each exchange behind its deadline,
     overruns, exchanges that brought more than one reading (a late host), the real-time
