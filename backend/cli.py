@@ -368,7 +368,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, default=8000, help="port (default 8000; 0: any)")
     serve.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")
     serve.add_argument("--data-dir", default="data", help="recorded runs and audit log")
-    serve.add_argument("--token", help="bearer token for state changes (or PIEZO_CONSOLE_TOKEN)")
+    serve.add_argument(
+        "--token", help="bearer token every request but /health needs (or PIEZO_CONSOLE_TOKEN)"
+    )
     serve.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     serve.add_argument("--no-viser", action="store_true", help="no 3D scene server")
     serve.add_argument(
