@@ -184,18 +184,32 @@ def _moves(http: httpx.Client, targets: list[float]) -> dict[str, Any]:
 
 
 def _stall(http: httpx.Client, emulator: _Process, freeze_s: float) -> dict[str, Any]:
-    """Freeze the loop process mid-move for longer than the horizon; what the board did."""
-    http.post("/reset")
+    """Freeze the loop process mid-move for longer than the horizon; what the board did. A
+    stall that could not be set up (the stage would not reset or move) is reported as such."""
+    before = http.get("/state").json()
+    reset = http.post("/reset")
     r = http.post("/move", json={"target_um": 50.0})
     time.sleep(1.0)
-    http.post("/move", json={"target_um": 450.0})
+    second = http.post("/move", json={"target_um": 450.0})
     time.sleep(0.05)  # in the rough move, driving
+    frozen_in = http.get("/state").json()["mode"]
     pid = int(http.get("/diagnostics").json()["loop_pid"])
     os.kill(pid, signal.SIGSTOP)
     time.sleep(freeze_s)
     with contextlib.suppress(ProcessLookupError):  # the console's watchdog killed it: hung
         os.kill(pid, signal.SIGCONT)
-    match = emulator.wait_for(HORIZON_LINE, 5.0)
+    setup = {
+        "mode_before": before["mode"],
+        "fault_before": before["fault"],
+        "reset_status": reset.status_code,
+        "reset_answer": reset.json(),
+        "moves_accepted": [r.status_code, second.status_code],
+        "frozen_in_mode": frozen_in,
+    }
+    try:
+        match = emulator.wait_for(HORIZON_LINE, 5.0)
+    except RuntimeError as exc:
+        return {"frozen_ms": freeze_s * 1e3, "error": str(exc), **setup}
     deadline = time.monotonic() + 60.0
     while time.monotonic() < deadline:  # the loop back (a new one, if it was replaced)
         diag = http.get("/diagnostics").json()
@@ -211,7 +225,7 @@ def _stall(http: httpx.Client, emulator: _Process, freeze_s: float) -> dict[str,
         "frozen_ms": freeze_s * 1e3,
         "zeroed_after_ms": int(match.group(2)),
         "fault": state["fault"],
-        "move_accepted": r.status_code == 202,
+        **setup,
     }
 
 
@@ -343,7 +357,9 @@ def format_table(r: dict[str, Any]) -> str:
     ]
     if rt["fault_reasons"]:
         lines.append(f"  faults: {rt['fault_reasons']}")
-    if st:
+    if st.get("error"):
+        lines.append(f"  stall: NOT SHOWN: {st['error']}; set-up: {st}")
+    elif st:
         lines.append(
             f"  stall: loop process frozen {st['frozen_ms']:.0f} ms mid-move: the board zeroed "
             f"its drives {st['zeroed_after_ms']} ms after the last plan came "
