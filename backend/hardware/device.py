@@ -31,6 +31,7 @@ from backend.hardware.stage import KEEPALIVE_S, TICK_S, DrivePlan, Stage, StageF
 
 RTT_HISTORY = 1 << 17
 DEFAULT_HORIZON_TICKS = 50  # 50 ms of planned commands: beyond the worst host lateness seen
+LINK_PATIENCE_S = 0.2  # a realtime board's link is lost after this long without a reply
 # A realtime tick moves about 330 bytes (READINGS and EXCHANGE with their replies): 4 Mbaud
 # carries it in 0.8 ms. A USB CDC line (or the emulator's pty) ignores the figure.
 DEFAULT_BAUD = 4_000_000
@@ -274,6 +275,10 @@ class DeviceStage(Stage):
             # A resend must reach a board on its own clock before its plan runs out.
             horizon_s = horizon_ticks * TICK_S
             self.reply_timeout_s = min(reply_timeout_s, horizon_s / (tries + 1))
+            # Such a board plays its plan through a host's or a link's hiccup, and zeroes its
+            # drives by itself when the plan runs out: keep asking (the same frame) for as long
+            # as its heartbeat watchdog would wait, and only then call the link lost.
+            self.tries = max(tries, math.ceil(LINK_PATIENCE_S / self.reply_timeout_s))
 
     def found_text(self) -> str | None:
         """What the board had latched when this session began, in words (None: nothing)."""
@@ -600,7 +605,10 @@ class DeviceStage(Stage):
             counters.protocol_errors += 1
             self._lose_link(f"communication lost with {self.url}: {exc}")
             return None
-        self._lose_link(f"communication lost with {self.url}: no reply in {self.tries} tries")
+        waited = f" ({self.tries * self.reply_timeout_s * 1e3:.0f} ms)" if self._realtime else ""
+        self._lose_link(
+            f"communication lost with {self.url}: no reply in {self.tries} tries{waited}"
+        )
         return None
 
     def _lose_link(self, reason: str) -> None:

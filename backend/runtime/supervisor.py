@@ -21,9 +21,10 @@ STALE_DEPTH_TICKS = 3
 STALE_SHARE = 0.35
 STALE_WINDOW_S = 0.2
 # An exchange that brings several readings means the console was late; now and then is what the
-# horizon is for, several exchanges in a row mean it cannot keep up at all.
+# horizon is for (a host's hiccup of tens of milliseconds, caught up over a few exchanges). A
+# console that stays behind at every exchange for twice the default horizon cannot keep up.
 LATE_BATCH = 5
-LATE_STREAK = 3
+LATE_FOR_TICKS = 100
 
 
 class Supervisor:
@@ -58,13 +59,14 @@ class Supervisor:
         return self._late_streak
 
     def check_batch(self, readings: int, active: bool) -> str | None:
-        """The number of readings the last exchange brought (1: on time)."""
-        self._late_streak = self._late_streak + 1 if readings > LATE_BATCH else 0
-        if active and self._late_streak >= LATE_STREAK:
+        """The number of readings the last exchange brought (1: on time). The streak is the
+        ticks of readings brought by exchanges in a row that each brought over LATE_BATCH."""
+        self._late_streak = self._late_streak + readings if readings > LATE_BATCH else 0
+        if active and self._late_streak >= LATE_FOR_TICKS:
             return (
-                f"the console keeps falling behind the board: {LATE_STREAK} exchanges in a row "
-                f"each brought more than {LATE_BATCH} ticks of readings (the host or the link "
-                "is too slow for a board on its own clock)"
+                "the console keeps falling behind the board: every exchange for the last "
+                f"{self._late_streak} ticks brought more than {LATE_BATCH} ticks of readings "
+                "(the host or the link is too slow for a board on its own clock)"
             )
         return None
 
