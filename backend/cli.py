@@ -27,9 +27,9 @@ def _print_json_or_table(result: dict[str, Any], as_json: bool, table: str) -> N
 
 
 def _bench_sim(args: argparse.Namespace) -> int:
-    from sim.benchmark import run_benchmark
+    from backend.hardware.sim_stage import benchmark_simulator
 
-    result = run_benchmark(radau=not args.no_reference, lsoda_rtol=args.lsoda_rtol)
+    result = benchmark_simulator(radau=not args.no_reference, lsoda_rtol=args.lsoda_rtol)
     lines = [
         f"pattern: {result['pattern']}",
         f"  simulated {result['sim_time_s']:.1f} s in {result['wall_time_s'] * 1e3:.1f} ms "
@@ -62,18 +62,16 @@ class _UsageError(Exception):
 
 
 def _load_plant(path: str | None) -> Any:
-    from sim import ParameterError, StageParams
+    from backend.hardware.sim_stage import PlantError, load_plant
 
-    if path is None:
-        return StageParams.reference()
     try:
-        return StageParams.from_toml(path)
-    except ParameterError as exc:
+        return load_plant(path)
+    except PlantError as exc:
         raise _UsageError(f"--plant {path}: {exc}") from None
 
 
 def _identify(args: argparse.Namespace) -> int:
-    from backend.control.identification import identify
+    from backend.scenario.identify import identify
 
     params = _load_plant(args.plant)
     result = identify(
@@ -110,7 +108,11 @@ def _bench_server(args: argparse.Namespace) -> int:
 
     if not 1 <= args.clients <= 200 or not 5 <= args.seconds <= 3600:
         raise _UsageError("--clients must be 1..200 and --seconds 5..3600")
-    result = run_bench(args.clients, args.seconds)
+    if not 1 <= args.axes <= 8:
+        raise _UsageError(f"--axes must be 1..8, got {args.axes}")
+    if not 0 <= args.idle_seconds <= 600:
+        raise _UsageError(f"--idle-seconds must be 0..600, got {args.idle_seconds}")
+    result = run_bench(args.clients, args.seconds, idle_s=args.idle_seconds, axes=args.axes)
     _print_json_or_table(result, args.json, format_table(result))
     return 0
 
@@ -169,9 +171,9 @@ def _serve(args: argparse.Namespace) -> int:
     from backend.api.app import Settings, create_app
     from backend.api.hub import PING_INTERVAL_S, PING_TIMEOUT_S
     from backend.api.wsinput import MAX_FRAME_BYTES
+    from backend.runtime.console_config import AxisSpec, ConfigError, load_console_config
     from backend.runtime.loopproc import LoopStartError
-    from backend.runtime.service import AxisSpec, ConsoleService
-    from backend.runtime.worker import StageSpec
+    from backend.runtime.service import ConsoleService
 
     token = args.token or os.environ.get("PIEZO_CONSOLE_TOKEN") or None
     try:
@@ -189,15 +191,23 @@ def _serve(args: argparse.Namespace) -> int:
         raise _UsageError(f"--horizon-ms must be 1..200, got {args.horizon_ms}")
     if not 0 <= args.rt_priority <= 99:
         raise _UsageError(f"--rt-priority must be 0..99 (0: do not ask), got {args.rt_priority}")
-    params = _load_plant(args.plant)
-    if args.stage != "sim":
-        _check_stage_url(args.stage)
-    stage = StageSpec(
-        url=args.stage,
-        plant=params.as_dict() if args.plant else None,
-        seed=args.seed,
-        horizon_ticks=args.horizon_ms,
-    )
+    try:
+        if args.config is not None:
+            given = [f"--{k}" for k in ("stage", "plant") if getattr(args, k) is not None]
+            if given:
+                raise ConfigError(
+                    f"{' and '.join(given)} with --config: give each axis's stage and plant "
+                    "in the config file"
+                )
+            axes = load_console_config(args.config, horizon_ms=args.horizon_ms)
+        else:
+            axes = [
+                AxisSpec.build(
+                    "x", args.stage or "sim", args.plant, args.seed, args.horizon_ms, where="--"
+                )
+            ]
+    except ConfigError as exc:
+        raise _UsageError(str(exc)) from None
     data_dir = Path(args.data_dir)
     try:
         data_dir.mkdir(parents=True, exist_ok=True)
@@ -215,7 +225,7 @@ def _serve(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise _UsageError(f"cannot listen on {args.host}:{args.port}: {exc.strerror}") from None
     service = ConsoleService(
-        [AxisSpec("x", stage, (params.sensor_min_m, params.sensor_max_m))],
+        axes,
         data_dir,
         rt_priority=args.rt_priority or None,
     )
@@ -224,32 +234,41 @@ def _serve(args: argparse.Namespace) -> int:
     except LoopStartError as exc:
         sock.close()
         service.close()
-        where = f"--stage {args.stage}" if args.stage != "sim" else "the simulated stage"
-        raise _UsageError(f"{where}: {exc}") from None
+        raise _UsageError(str(exc)) from None
     sock.listen(128)
     port = sock.getsockname()[1]
     app = create_app(
         Settings(token=token, public_read=args.public_read, viser=not args.no_viser), service
     )
     host = f"[{args.host}]" if family == socket.AF_INET6 else args.host
-    ready = service.ready["x"]
-    stage_text = ready.stage_url if args.stage != "sim" else "simulator"
+
+    def stage_text(spec: AxisSpec) -> str:
+        return "simulator" if spec.stage.simulated else service.ready[spec.name].stage_url
+
+    stages = (
+        f"stage: {stage_text(axes[0])}"
+        if len(axes) == 1
+        else "axes: " + ", ".join(f"{a.name} ({stage_text(a)})" for a in axes)
+    )
     print(
         f"piezo-console: console at http://{host}:{port}/  (API /api/v1, docs /docs; "
-        f"stage: {stage_text}; data: {data_dir})",
+        f"{stages}; data: {data_dir})",
         flush=True,
     )
-    board = ""
-    if args.stage != "sim":
-        board = (
-            f"; the board runs on its own clock, {ready.horizon_ticks} ms of commands ahead"
-            if ready.board_realtime
-            else "; the board runs in lockstep"
+    for spec in axes:
+        ready = service.ready[spec.name]
+        board = ""
+        if not spec.stage.simulated:
+            board = (
+                f"; the board runs on its own clock, {ready.horizon_ticks} ms of commands ahead"
+                if ready.board_realtime
+                else "; the board runs in lockstep"
+            )
+        print(
+            f"piezo-console: axis {spec.name}: control loop in process {ready.pid}, "
+            f"{ready.realtime_text}{board}",
+            flush=True,
         )
-    print(
-        f"piezo-console: axis x: control loop in process {ready.pid}, {ready.realtime_text}{board}",
-        flush=True,
-    )
     config = uvicorn.Config(
         app,
         log_level="warning",
@@ -268,16 +287,6 @@ def _serve(args: argparse.Namespace) -> int:
     uvicorn.Server(config).run(sockets=[sock])
     print("piezo-console: stopped, drives at zero", flush=True)
     return 0
-
-
-def _check_stage_url(url: str) -> None:
-    """A board's URL, checked for its form before any process starts."""
-    from backend.hardware.device import transport_for
-
-    try:
-        transport_for(url)
-    except ValueError as exc:
-        raise _UsageError(f"--stage {exc}") from None
 
 
 def _emulator(args: argparse.Namespace) -> int:
@@ -324,7 +333,9 @@ def _bench_realtime(args: argparse.Namespace) -> int:
         raise _UsageError(f"--minutes must be 0.1..600, got {args.minutes:g}")
     if not 0 <= args.hogs <= 64 or not 0 <= args.clients <= 200:
         raise _UsageError("--hogs must be 0..64 and --clients 0..200")
-    result = run_bench(args.minutes, args.clients, args.hogs, args.lockstep_moves)
+    if not 1 <= args.axes <= 8:
+        raise _UsageError(f"--axes must be 1..8, got {args.axes}")
+    result = run_bench(args.minutes, args.clients, args.hogs, args.lockstep_moves, args.axes)
     _print_json_or_table(result, args.json, format_table(result))
     return 0
 
@@ -362,7 +373,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     serve = sub.add_parser("serve", help="the console on the simulated stage (default)")
     serve.add_argument(
-        "--stage", default="sim", help="sim (default), tcp://HOST:PORT or serial:///dev/X"
+        "--stage", help="one axis's stage: sim (default), tcp://HOST:PORT or serial:///dev/X"
+    )
+    serve.add_argument(
+        "--config",
+        metavar="FILE",
+        help="console.toml: several axes, one [axes.NAME] table each (stage, plant, limits, ...)",
     )
     serve.add_argument("--host", default="127.0.0.1", help="listen address (default loopback)")
     serve.add_argument("--port", type=int, default=8000, help="port (default 8000; 0: any)")
@@ -420,6 +436,12 @@ def build_parser() -> argparse.ArgumentParser:
     b_srv.add_argument("--json", action="store_true", help="print one JSON object")
     b_srv.add_argument("--clients", type=int, default=20, help="WebSocket clients (default 20)")
     b_srv.add_argument("--seconds", type=float, default=60.0, help="run length (default 60)")
+    b_srv.add_argument(
+        "--axes", type=int, default=1, help="simulated axes in one console (default 1)"
+    )
+    b_srv.add_argument(
+        "--idle-seconds", type=float, default=10.0, help="CPU measured idle first (default 10)"
+    )
     b_srv.set_defaults(run=_bench_server)
 
     b_con = bench_sub.add_parser("console", help="the browser console's plot rate and memory")
@@ -448,6 +470,9 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="moves of the lockstep run beside it (default: as many as the realtime run)",
+    )
+    b_rt.add_argument(
+        "--axes", type=int, default=1, help="axes, each on an emulator of its own (default 1)"
     )
     b_rt.set_defaults(run=_bench_realtime)
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import copy
 import csv
 import io
 import json
@@ -291,10 +292,19 @@ def parse_telemetry_csv(text: str) -> dict[str, np.ndarray]:
 
 
 def _samples(message: str | bytes) -> tuple[list[dict[str, Any]], str | None]:
-    """A telemetry message's samples, and the acknowledgement to send once they are read."""
-    samples: list[dict[str, Any]] = json.loads(message).get("samples", [])
-    ack = json.dumps({"ack": samples[-1]["seq"]}) if samples else None
+    """A telemetry message's samples, each with its "axis", and the acknowledgement to send
+    once they are read."""
+    data = json.loads(message)
+    axis = data.get("axis")
+    samples: list[dict[str, Any]] = data.get("samples", [])
+    for sample in samples:
+        sample["axis"] = axis
+    ack = json.dumps({"ack": samples[-1]["seq"], "axis": axis}) if samples else None
     return samples, ack
+
+
+def _telemetry_path(axes: list[str] | None) -> str:
+    return "/ws/telemetry?ack=1" + (f"&axes={','.join(axes)}" if axes else "")
 
 
 # --- every call, once -------------------------------------------------------------------------
@@ -302,6 +312,25 @@ class _Calls:
     """The API's calls as steps; ConsoleClient and AsyncConsoleClient carry them out."""
 
     _session: _Session
+    _axis: str | None = None  # an axis view (axis()): its routes are under /axes/{name}
+    _view = False
+
+    def _at(self, path: str) -> str:
+        return path if self._axis is None else f"/axes/{self._axis}{path}"
+
+    def axis(self, name: str) -> Self:
+        """The same client acting on one axis: `console.axis("y").move(target_um=100)`.
+        It shares this client's connection and lease; closing it closes nothing. Without
+        it, a client acts on the first axis (stop() and reset(): on every axis)."""
+        view = copy.copy(self)
+        view._axis = name
+        view._view = True
+        return view
+
+    @property
+    def axis_name(self) -> str | None:
+        """The axis this view acts on (None: the console's first axis)."""
+        return self._axis
 
     @property
     def api_url(self) -> str:
@@ -326,13 +355,13 @@ class _Calls:
     def state(self) -> Steps[dict[str, Any]]:
         """The latest 1 kHz sample: mode, position_um, target_um, error_nm, in_position,
         vcm_voltage_v, pzt_voltage_v, coil_current_a, fault, time_s (stage time, s), ..."""
-        return (yield _Request("GET", "/state"))
+        return (yield _Request("GET", self._at("/state")))
 
     @_Call
     def config(self) -> Steps[dict[str, Any]]:
         """Soft limits (um), tolerance (nm), move timeout (s), following-error limit (um),
         controller, and the sensor's range (um)."""
-        return (yield _Request("GET", "/config"))
+        return (yield _Request("GET", self._at("/config")))
 
     @_Call
     def set_config(self, **changes: float | str) -> Steps[dict[str, Any]]:
@@ -340,7 +369,7 @@ class _Calls:
         move_timeout_s, following_error_um, controller); returns the new configuration.
         Limits that exclude where the stage is, or the target of a move under way, raise
         ConflictError saying so."""
-        return (yield _Request("PATCH", "/config", dict(changes)))
+        return (yield _Request("PATCH", self._at("/config"), dict(changes)))
 
     # motion
     @_Call
@@ -358,16 +387,45 @@ class _Calls:
         raises MoveFailed if it ended without settling and MoveTimeout after timeout_s.
         Without wait, returns {"move_id": ...} at once.
         """
-        accepted = yield _Request("POST", "/move", _move_body(target_um, by_um))
+        accepted = yield _Request("POST", self._at("/move"), _move_body(target_um, by_um))
         if not wait:
             return {"move_id": accepted["move_id"]}
         return (yield from self._wait(accepted["move_id"], timeout_s))
 
     @_Call
+    def move_all(
+        self, targets_um: dict[str, float], wait: bool = True, timeout_s: float = 10.0
+    ) -> Steps[dict[str, Any]]:
+        """A coordinated move: every axis named to its target (um), all starting at the same
+        tick; nothing moves if any target or axis is refused. With wait (the default), polls
+        until every axis has ended and returns the record: all_settled_s (from the common
+        start until the last axis settled), start_spread_ms, and each axis's metrics under
+        "axes"; raises MoveFailed if any axis did not settle. Without wait: {"move_id": ...}."""
+        accepted = yield _Request("POST", "/moves", {"targets_um": dict(targets_um)})
+        move_id = accepted["move_id"]
+        if not wait:
+            return {"move_id": move_id}
+        deadline = time.monotonic() + timeout_s
+        while True:
+            record = yield _Request("GET", f"/moves/{move_id}")
+            if all(_finished(m) for m in record["axes"].values()):
+                if record["status"] != "settled":
+                    raise MoveFailed(record)
+                return dict(record)
+            if time.monotonic() > deadline:
+                raise MoveTimeout(record, timeout_s)
+            yield _Pause(POLL_S)
+
+    @_Call
+    def axes(self) -> Steps[list[dict[str, Any]]]:
+        """Every axis of the console, in its configured order: name, stage, config, state."""
+        return (yield _Request("GET", "/axes"))
+
+    @_Call
     def move_status(self, move_id: str) -> Steps[dict[str, Any]]:
         """The move's record: status (queued, moving, settled, superseded, stopped, failed),
         target_um, start_um, reason, command_latency_ms, metrics (None until finished)."""
-        return (yield _Request("GET", f"/moves/{move_id}"))
+        return (yield _Request("GET", self._at(f"/moves/{move_id}")))
 
     @_Call
     def wait_move(self, move_id: str, timeout_s: float = 10.0) -> Steps[dict[str, Any]]:
@@ -377,7 +435,7 @@ class _Calls:
     def _wait(self, move_id: str, timeout_s: float) -> Steps[dict[str, Any]]:
         deadline = time.monotonic() + timeout_s
         while True:
-            record = yield _Request("GET", f"/moves/{move_id}")
+            record = yield _Request("GET", self._at(f"/moves/{move_id}"))
             if _finished(record):
                 return _result(record)
             if time.monotonic() > deadline:
@@ -389,7 +447,7 @@ class _Calls:
         self, step_um: float, wait: bool = True, timeout_s: float = 10.0
     ) -> Steps[dict[str, Any]]:
         """A tweak: a relative move of step_um (um). Waits and returns metrics as move()."""
-        accepted = yield _Request("POST", "/jog", {"step_um": step_um})
+        accepted = yield _Request("POST", self._at("/jog"), {"step_um": step_um})
         if not wait:
             return {"move_id": accepted["move_id"]}
         return (yield from self._wait(accepted["move_id"], timeout_s))
@@ -397,17 +455,17 @@ class _Calls:
     @_Call
     def jog_continuous(self, velocity_um_s: float) -> Steps[None]:
         """Jog at velocity_um_s (um/s); it stops by itself unless renewed within 0.5 s."""
-        yield _Request("POST", "/jog/continuous", {"velocity_um_s": velocity_um_s})
+        yield _Request("POST", self._at("/jog/continuous"), {"velocity_um_s": velocity_um_s})
 
     @_Call
     def jog_stop(self) -> Steps[None]:
         """End a continuous jog (the stage stops and holds)."""
-        yield _Request("POST", "/jog/stop")
+        yield _Request("POST", self._at("/jog/stop"))
 
     @_Call
     def stop(self) -> Steps[None]:
         """Halt and hold. Any client may stop the stage."""
-        yield _Request("POST", "/stop")
+        yield _Request("POST", self._at("/stop"))
 
     @_Call
     def estop(self) -> Steps[None]:
@@ -417,7 +475,7 @@ class _Calls:
     @_Call
     def reset(self) -> Steps[None]:
         """Clear a fault or an e-stop; the stage comes back idle."""
-        yield _Request("POST", "/reset")
+        yield _Request("POST", self._at("/reset"))
 
     # the control lease
     @_Call
@@ -438,6 +496,9 @@ class _Calls:
         self._session.lease_token = None
         return info
 
+    def _own_axes(self) -> list[str] | None:
+        return [self._axis] if self._axis is not None else None
+
     def _give_back(self) -> Steps[None]:
         """On close: give the lease back if this client took it (a lease since taken over
         by someone else is theirs: the server refuses, and that is fine)."""
@@ -453,7 +514,7 @@ class _Calls:
         """Every recorded motion, oldest first: run_id, started_wall, ended_wall (None while
         recording), samples, status ("recording", "complete", or "interrupted": cut short
         by a crash), bytes."""
-        return (yield _Request("GET", "/runs"))
+        return (yield _Request("GET", self._at("/runs")))
 
     @_Call
     def latest_run(self, timeout_s: float = 10.0) -> Steps[dict[str, Any] | None]:
@@ -462,7 +523,7 @@ class _Calls:
         a run of its own, and after it, to get that run."""
         deadline = time.monotonic() + timeout_s
         while True:
-            runs = yield _Request("GET", "/runs")
+            runs = yield _Request("GET", self._at("/runs"))
             if not runs or runs[-1]["ended_wall"] is not None:
                 return runs[-1] if runs else None
             if time.monotonic() > deadline:
@@ -513,7 +574,10 @@ class ConsoleClient(_Calls):
         self.close()
 
     def close(self) -> None:
-        """Give back the control lease if this client holds it, and close the connection."""
+        """Give back the control lease if this client holds it, and close the connection
+        (an axis view closes nothing: its client does)."""
+        if self._view:
+            return
         if self.release_on_close:
             self._carry_out(self._give_back())
         self._http.close()
@@ -540,14 +604,17 @@ class ConsoleClient(_Calls):
             except ConsoleError as exc:
                 failure = exc
 
-    def telemetry(self, open_timeout_s: float = 10.0) -> Iterator[dict[str, Any]]:
-        """Live samples from /ws/telemetry, one dict each (seq, t_s, position_um, target_um,
-        vcm_voltage_v, pzt_voltage_v, coil_current_a, mode, ...), about 1000 a second, until
+    def telemetry(
+        self, open_timeout_s: float = 10.0, axes: list[str] | None = None
+    ) -> Iterator[dict[str, Any]]:
+        """Live samples from /ws/telemetry, one dict each (axis, seq, t_s, position_um,
+        target_um, vcm_voltage_v, pzt_voltage_v, coil_current_a, mode, ...), about 1000 a
+        second per axis (the axes given; an axis view: its own; else every axis), until
         you stop iterating. Each message is acknowledged once you have taken its samples: read
         slower than they come and you get the newest samples, never stale ones (seq jumps
         where some were left out). The socket closes when the loop ends or the iterator is
         closed."""
-        url = self._session.ws_url("/ws/telemetry?ack=1")
+        url = self._session.ws_url(_telemetry_path(axes or self._own_axes()))
         with websockets.sync.client.connect(
             url, open_timeout=open_timeout_s, additional_headers=self._session.ws_headers()
         ) as ws:
@@ -587,7 +654,10 @@ class AsyncConsoleClient(_Calls):
         await self.aclose()
 
     async def aclose(self) -> None:
-        """Give back the control lease if this client holds it, and close the connection."""
+        """Give back the control lease if this client holds it, and close the connection
+        (an axis view closes nothing: its client does)."""
+        if self._view:
+            return
         if self.release_on_close:
             await self._carry_out(self._give_back())
         await self._http.aclose()
@@ -614,9 +684,11 @@ class AsyncConsoleClient(_Calls):
             except ConsoleError as exc:
                 failure = exc
 
-    async def telemetry(self, open_timeout_s: float = 10.0) -> AsyncIterator[dict[str, Any]]:
+    async def telemetry(
+        self, open_timeout_s: float = 10.0, axes: list[str] | None = None
+    ) -> AsyncIterator[dict[str, Any]]:
         """Live samples from /ws/telemetry (see ConsoleClient.telemetry)."""
-        url = self._session.ws_url("/ws/telemetry?ack=1")
+        url = self._session.ws_url(_telemetry_path(axes or self._own_axes()))
         async with websockets.connect(
             url, open_timeout=open_timeout_s, additional_headers=self._session.ws_headers()
         ) as ws:

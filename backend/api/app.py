@@ -11,16 +11,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fastapi import FastAPI, HTTPException, Request, status
+from fastapi import Depends, FastAPI, HTTPException, Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
-from backend.api.deps import LeaseHeader
+from backend.api.deps import LeaseHeader, axis_path
+from backend.api.errors import responses
 from backend.api.hub import TelemetryHub
 from backend.api.limits import InputLimits
 from backend.api.routers import (
+    axes,
     config,
     health,
     jog,
@@ -37,6 +39,7 @@ from backend.api.schemas import DISTANCES, POSITIONS
 from backend.runtime.service import ConsoleService, InvalidInput, NoAnswer, Refused
 
 PREFIX = "/api/v1"
+AXIS_PREFIX = PREFIX + "/axes/{axis}"
 FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
 
 
@@ -53,7 +56,7 @@ def create_app(settings: Settings, service: ConsoleService) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        hub = TelemetryHub(service.first.ring)
+        hub = TelemetryHub({name: axis.ring for name, axis in service.axes.items()})
         app.state.console = service
         app.state.hub = hub
         hub.start(asyncio.get_running_loop())
@@ -61,7 +64,7 @@ def create_app(settings: Settings, service: ConsoleService) -> FastAPI:
         if settings.viser:
             from backend.viz.scene import StageScene
 
-            scene = StageScene(service.first)
+            scene = StageScene(list(service.axes.values()))
             scene.start()
         app.state.scene = scene
         try:
@@ -116,15 +119,44 @@ def create_app(settings: Settings, service: ConsoleService) -> FastAPI:
             status_code=status.HTTP_503_SERVICE_UNAVAILABLE, content={"detail": str(exc)}
         )
 
-    routers = (health, state, moves, jog, motion, config, runs, lease, sim, telemetry_router)
-    for module in routers:
-        app.include_router(module.router, prefix=PREFIX)
+    # Everything an axis has, under /api/v1/axes/{axis}/, and at /api/v1/ for the first axis
+    # (Stop and Reset: every axis), so that one-axis scripts keep working.
+    per_axis = (
+        state.router,
+        moves.router,
+        jog.router,
+        motion.router,
+        config.router,
+        runs.router,
+        sim.router,
+    )
+    console = (
+        health.router,
+        axes.router,
+        moves.coordinated,
+        motion.estop_router,
+        runs.files,
+        lease.router,
+        telemetry_router.router,
+    )
+    mounted: list[tuple[str, Any]] = []
+    for router in (*console, *per_axis):
+        app.include_router(router, prefix=PREFIX)
+        mounted.append((PREFIX, router))
+    for router in per_axis:
+        app.include_router(
+            router,
+            prefix=AXIS_PREFIX,
+            dependencies=[Depends(axis_path)],
+            responses=responses(404),
+        )
+        mounted.append((AXIS_PREFIX, router))
     app.include_router(viser_proxy.router)
     _mount_frontend(app, settings.frontend_dir)
     methods = [
-        (PREFIX + route.path, set(route.methods))
-        for module in routers
-        for route in module.router.routes
+        (prefix + route.path, set(route.methods))
+        for prefix, router in mounted
+        for route in router.routes
         if getattr(route, "methods", None)
     ]
     app.add_middleware(LeaseHeader)
@@ -157,8 +189,15 @@ def _openapi(app: FastAPI, service: ConsoleService, secured: bool) -> dict[str, 
             for operation in item.values():
                 if isinstance(operation, dict):
                     operation.pop("security", None)
-    lo, hi = (round(v * 1e6, 6) for v in (service.first.sensor_min_m, service.first.sensor_max_m))
+    _axis_operations(schema, list(service.axes))
+    # Any axis's sensor range bounds a position (each axis checks its own, naming it).
+    lo = round(min(a.sensor_min_m for a in service.axes.values()) * 1e6, 6)
+    hi = round(max(a.sensor_max_m for a in service.axes.values()) * 1e6, 6)
     models = schema.get("components", {}).get("schemas", {})
+    targets = models.get("CoordinatedMoveRequest", {}).get("properties", {}).get("targets_um", {})
+    for value in targets.get("patternProperties", {}).values():
+        if value.get("type") == "number":
+            value["minimum"], value["maximum"] = lo, hi
     for bounds, groups in (((lo, hi), POSITIONS), ((lo - hi, hi - lo), DISTANCES)):
         for model, fields in groups.items():
             for name in fields:
@@ -168,6 +207,36 @@ def _openapi(app: FastAPI, service: ConsoleService, secured: bool) -> dict[str, 
                         option["minimum"], option["maximum"] = bounds
     app.openapi_schema = schema
     return schema
+
+
+def _axis_operations(schema: dict[str, Any], axes: list[str]) -> None:
+    """The routes of one axis are mounted twice (for the first axis, and under
+    /api/v1/axes/{axis}/): a named operation gets its own name under the axis, its links
+    carry the axis along, and {axis} is one of this console's axes."""
+    paths = schema.get("paths", {})
+    for path, item in paths.items():
+        if not path.startswith(AXIS_PREFIX):
+            continue
+        for operation in item.values():
+            if not isinstance(operation, dict):
+                continue
+            for parameter in operation.get("parameters", []):
+                if parameter.get("in") == "path" and parameter.get("name") == "axis":
+                    parameter["schema"] = {**parameter.get("schema", {}), "enum": axes}
+            if operation.get("operationId") in ("get_move",):
+                operation["operationId"] += "_on_axis"
+            for response in operation.get("responses", {}).values():
+                links = response.get("links")
+                if links:  # new objects: the route's own are shared by both mounts
+                    response["links"] = {
+                        name: {
+                            "operationId": "get_move_on_axis",
+                            "parameters": {**link["parameters"], "axis": "$request.path.axis"},
+                        }
+                        if link.get("operationId") == "get_move"
+                        else link
+                        for name, link in links.items()
+                    }
 
 
 def _mount_frontend(app: FastAPI, frontend: Path) -> None:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import hmac
 from typing import Annotated, Any
 
-from fastapi import Depends, Header, HTTPException, Request, Response, WebSocket, status
+from fastapi import Depends, Header, HTTPException, Path, Request, Response, WebSocket, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from backend.runtime.lease import Caller
@@ -33,6 +33,37 @@ def get_service(request: Request) -> ConsoleService:
 
 
 ServiceDep = Annotated[ConsoleService, Depends(get_service)]
+AXIS_PATTERN = r"^[a-z][a-z0-9_]{0,15}$"
+
+
+def axis_path(
+    axis: Annotated[
+        str,
+        Path(
+            pattern=AXIS_PATTERN,
+            max_length=16,
+            description="an axis's name, as GET /api/v1/axes lists them (404 if none)",
+        ),
+    ],
+) -> None:
+    """The {axis} of /api/v1/axes/{axis}/...: its form, checked and documented."""
+
+
+def selected_axis(request: Request) -> str | None:
+    """The axis a route acts on: the path's {axis} under /api/v1/axes/, else None (the routes
+    of a one-axis console: the first axis, or every axis for Stop and Reset)."""
+    name = request.path_params.get("axis")
+    if name is None:
+        return None
+    service: ConsoleService = request.app.state.console
+    if name not in service.axes:
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND, f"no axis {name!r} (axes: {', '.join(service.axes)})"
+        )
+    return str(name)
+
+
+AxisDep = Annotated[str | None, Depends(selected_axis)]
 
 
 def client_name(raw: str | None, peer: str) -> tuple[str, bool]:

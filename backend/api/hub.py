@@ -57,6 +57,10 @@ class Message:
 
 @dataclass(eq=False)
 class Subscriber:
+    """One client's stream of one axis (a client reading several axes has one per axis, all
+    waking the same event)."""
+
+    axis: str = "x"
     pending: deque[Message] = field(default_factory=deque)
     dropped: int = 0  # samples never sent to this client
     pending_dropped: int = 0  # of those, not yet reported to it
@@ -84,10 +88,17 @@ class Subscriber:
         """Everything pending as one message, with the count of samples left out before it."""
         messages = list(self.pending)
         self.pending.clear()
-        head = f'{{"dropped": {self.pending_dropped}, ' if self.pending_dropped else "{"
+        head = f'{{"axis": "{self.axis}", '
+        if self.pending_dropped:
+            head += f'"dropped": {self.pending_dropped}, '
         self.pending_dropped = 0
         self.in_flight = (messages[-1].last_seq, time.monotonic())
         return head + '"samples": [' + ",".join(m.body for m in messages if m.body) + "]}"
+
+    @property
+    def in_flight_seq(self) -> int:
+        """The last seq of the message on its way (-1: none)."""
+        return self.in_flight[0] if self.in_flight is not None else -1
 
     def ack(self, seq: int) -> None:
         """The client has read up to seq and wants more."""
@@ -101,8 +112,10 @@ class Subscriber:
 
 
 class TelemetryHub:
-    def __init__(self, ring: TelemetryRing) -> None:
-        self.ring = ring
+    """The telemetry of every axis: one publisher thread reads each axis's ring."""
+
+    def __init__(self, rings: Mapping[str, TelemetryRing]) -> None:
+        self.rings = dict(rings)
         self.subscribers: set[Subscriber] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop = threading.Event()
@@ -117,8 +130,10 @@ class TelemetryHub:
         self._stop.set()
         self._thread.join(2.0)
 
-    def subscribe(self, acking: bool = False) -> Subscriber:
-        sub = Subscriber(acking=acking)
+    def subscribe(
+        self, axis: str, acking: bool = False, wake: asyncio.Event | None = None
+    ) -> Subscriber:
+        sub = Subscriber(axis=axis, acking=acking, wake=wake or asyncio.Event())
         self.subscribers.add(sub)
         return sub
 
@@ -126,22 +141,27 @@ class TelemetryHub:
         self.subscribers.discard(sub)
 
     def _run(self) -> None:
-        next_seq = self.ring.next_seq
+        next_seq = {axis: ring.next_seq for axis, ring in self.rings.items()}
         while not self._stop.wait(PERIOD_S):
-            _, cols = self.ring.read(next_seq, 4096)
-            n = len(cols["seq"])
-            if n == 0:
-                continue
-            next_seq = int(cols["seq"][-1]) + 1
-            message = Message(int(cols["seq"][0]), next_seq - 1, n, _encode(cols, n))
+            messages = []
+            for axis, ring in self.rings.items():
+                _, cols = ring.read(next_seq[axis], 4096)
+                n = len(cols["seq"])
+                if n == 0:
+                    continue
+                next_seq[axis] = int(cols["seq"][-1]) + 1
+                first = int(cols["seq"][0])
+                messages.append((axis, Message(first, next_seq[axis] - 1, n, _encode(cols, n))))
             loop = self._loop
-            if loop is not None and not loop.is_closed():
-                loop.call_soon_threadsafe(self._fan_out, message)
+            if messages and loop is not None and not loop.is_closed():
+                loop.call_soon_threadsafe(self._fan_out, messages)
 
-    def _fan_out(self, message: Message) -> None:
+    def _fan_out(self, messages: list[tuple[str, Message]]) -> None:
         self.messages += 1
-        for sub in self.subscribers:
-            sub.put(message)
+        for axis, message in messages:
+            for sub in self.subscribers:
+                if sub.axis == axis:
+                    sub.put(message)
 
 
 def _encode(cols: Mapping[str, Any], n: int) -> str:

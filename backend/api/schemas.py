@@ -6,9 +6,9 @@ server's to check (422 naming the limit)."""
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_validator
 from pydantic.json_schema import SkipJsonSchema
 
 from backend.records import Mode
@@ -49,11 +49,34 @@ class MoveRequest(BaseModel):
         None, description="relative move from the current target, um (the soft limits apply)"
     )
 
+    @model_validator(mode="before")
+    @classmethod
+    def no_nulls(cls, data: Any) -> Any:
+        """Left out, yes; null, no (the schema says number)."""
+        if isinstance(data, dict):
+            for name in ("target_um", "by_um"):
+                if name in data and data[name] is None:
+                    raise ValueError(f"{name} may be left out but not null")
+        return data
+
     @model_validator(mode="after")
     def exactly_one(self) -> MoveRequest:
         if (self.target_um is None) == (self.by_um is None):
             raise ValueError("give exactly one of target_um and by_um")
         return self
+
+
+AxisName = Annotated[str, StringConstraints(pattern=r"^[a-z][a-z0-9_]{0,15}$")]
+
+
+class CoordinatedMoveRequest(BaseModel):
+    model_config = STRICT
+    targets_um: dict[AxisName, float] = Field(
+        min_length=1,
+        max_length=8,
+        description="absolute target per axis, um (each within its axis's soft limits)",
+        json_schema_extra={"additionalProperties": False},
+    )
 
 
 class MoveAccepted(BaseModel):
@@ -127,6 +150,21 @@ class MoveView(BaseModel):
     metrics: dict[str, Any] | None
 
 
+class CoordinatedMoveView(BaseModel):
+    move_id: str
+    status: str = Field(description="queued, moving, settled (every axis), failed, stopped")
+    client: str
+    targets_um: dict[str, float]
+    start_spread_ms: float | None = Field(
+        description="between the first tick of the first axis and of the last, ms"
+    )
+    all_settled_s: float | None = Field(
+        description="from the common start until the last axis settled, s"
+    )
+    reason: str | None
+    axes: dict[str, MoveView]
+
+
 class State(BaseModel):
     """An axis's latest sample. Every number is null when it is not known (no reading, no
     target, a lost link), never a stale value."""
@@ -145,6 +183,13 @@ class State(BaseModel):
     seq: int
     lag_ms: float | None
     overruns: int
+
+
+class AxisInfo(BaseModel):
+    name: str
+    stage: str = Field(description='"sim", or the board\'s URL')
+    config: ConfigView
+    state: State
 
 
 class RunInfo(BaseModel):

@@ -23,7 +23,7 @@ from typing import Any
 
 import httpx
 
-from backend.benchmarks.server import _start_server
+from backend.benchmarks.harness import Console, take_lease
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = [
@@ -47,10 +47,12 @@ def run_bench(seconds: float = 30.0, scene: bool = True, warmup_s: float = 3.0) 
     if not Path(CHROMIUM).is_file():
         raise RuntimeError(f"{CHROMIUM} is missing: apt-get install -y chromium")
     with tempfile.TemporaryDirectory(prefix="bench-console-") as tmp:
-        proc, address = _start_server(Path(tmp), *([] if scene else ["--no-viser"]))
-        base = f"http://{address}"
+        console = Console(Path(tmp), *([] if scene else ["--no-viser"]))
+        base = console.base_url
         try:
             with sync_playwright() as p, httpx.Client(base_url=base, timeout=10.0) as http:
+                http.headers["X-Client-Id"] = "bench-console"
+                take_lease(http, "/api/v1")  # the bench moves the stage as a script does
                 browser = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
                 page = browser.new_page(viewport={"width": 1400, "height": 1000})
                 cdp = page.context.new_cdp_session(page)
@@ -67,11 +69,7 @@ def run_bench(seconds: float = 30.0, scene: bool = True, warmup_s: float = 3.0) 
                     moves = 0
                     while time.monotonic() < until:
                         target = TARGETS_UM[moves % 2]
-                        http.post(
-                            "/api/v1/move",
-                            json={"target_um": target},
-                            headers={"X-Client-Id": "bench-console"},
-                        ).raise_for_status()
+                        http.post("/api/v1/move", json={"target_um": target}).raise_for_status()
                         moves += 1
                         page.wait_for_timeout(1500)
                     return moves
@@ -90,8 +88,7 @@ def run_bench(seconds: float = 30.0, scene: bool = True, warmup_s: float = 3.0) 
                 heap_end = heap_mb()
                 browser.close()
         finally:
-            proc.terminate()
-            proc.wait(15)
+            console.terminate()
     return {
         "scene": scene,
         "seconds": round(elapsed, 2),

@@ -18,7 +18,6 @@ import asyncio
 import contextlib
 import json
 import os
-import queue
 import re
 import signal
 import subprocess
@@ -33,54 +32,13 @@ import httpx
 import numpy as np
 import websockets
 
+from backend.benchmarks.harness import Console, Emulator, Process, take_lease
+
 PY = sys.executable
-READY = re.compile(r"ready on tcp://127\.0\.0\.1:(\d+)")
-ADDRESS = re.compile(r"console at http://127\.0\.0\.1:(\d+)/")
 HORIZON_LINE = re.compile(r"horizon ran out at tick (\d+): drives at zero (\d+) ms after")
 MOVE_PERIOD_S = 1.5
 SETTLE_LIMIT_S = 1.5
 TOLERANCE_NM = 10.0 * (1 + 1e-6)
-
-
-class _Process:
-    """A child process whose stdout lines are kept (and looked for) as they come."""
-
-    def __init__(self, args: list[str]) -> None:
-        self.proc = subprocess.Popen(
-            args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
-        )
-        self.lines: queue.SimpleQueue[str] = queue.SimpleQueue()
-        self.log: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.log.append(line)
-            self.lines.put(line)
-
-    def wait_for(self, pattern: re.Pattern[str], timeout_s: float) -> re.Match[str]:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise RuntimeError(f"not seen within {timeout_s} s: {pattern.pattern}: {self.log}")
-            try:
-                line = self.lines.get(timeout=left)
-            except queue.Empty:
-                continue
-            match = pattern.search(line)
-            if match:
-                return match
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(15)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
 
 
 def _hogs(count: int) -> list[subprocess.Popen[bytes]]:
@@ -88,7 +46,7 @@ def _hogs(count: int) -> list[subprocess.Popen[bytes]]:
 
 
 async def _reader(url: str, stop: asyncio.Event, out: dict[str, int]) -> None:
-    last = None
+    last: dict[str, int] = {}
     out.update(samples=0, lost=0)
     async with websockets.connect(url, max_size=None) as ws:
         while not stop.is_set():
@@ -96,10 +54,12 @@ async def _reader(url: str, stop: asyncio.Event, out: dict[str, int]) -> None:
                 text = await asyncio.wait_for(ws.recv(), 1.0)
             except TimeoutError:
                 continue
-            for s in json.loads(text).get("samples", ()):
-                if last is not None and s["seq"] != last + 1:
-                    out["lost"] += s["seq"] - last - 1
-                last = s["seq"]
+            message = json.loads(text)
+            axis = message.get("axis", "")
+            for s in message.get("samples", ()):
+                if axis in last and s["seq"] != last[axis] + 1:
+                    out["lost"] += s["seq"] - last[axis] - 1
+                last[axis] = s["seq"]
                 out["samples"] += 1
 
 
@@ -125,38 +85,58 @@ def _readers(base: str, clients: int, stop: threading.Event) -> tuple[threading.
     return thread, results
 
 
-def _moves(http: httpx.Client, targets: list[float]) -> dict[str, Any]:
-    """A move every 1.5 s; each record as the console reports it. After a fault: reset."""
-    records: list[dict[str, Any]] = []
-    faults: list[str] = []
-    ids: list[str] = []
+def _moves(http: httpx.Client, targets: dict[str, list[float]]) -> dict[str, Any]:
+    """A move every 1.5 s on each axis (its own targets); each record as the console reports
+    it. After a fault: reset that axis. The figures over every axis, and per axis."""
+    faults: dict[str, list[str]] = {a: [] for a in targets}
+    ids: dict[str, list[str]] = {a: [] for a in targets}
+    refusals: list[str] = []
     t0 = time.monotonic()
-    for k, target in enumerate(targets):
+    count = len(next(iter(targets.values())))
+    for k in range(count):
         due = t0 + k * MOVE_PERIOD_S
         time.sleep(max(0.0, due - time.monotonic()))
-        state = http.get("/state").json()
-        if state["mode"] in ("fault", "estop"):
-            faults.append(str(state["fault"]))
-            http.post("/reset")
-            time.sleep(0.2)
-        r = http.post("/move", json={"target_um": target})
-        ids.append(r.json()["move_id"] if r.status_code == 202 else "")
+        for axis, axis_targets in targets.items():
+            state = http.get(f"/axes/{axis}/state").json()
+            if state["mode"] in ("fault", "estop"):
+                faults[axis].append(str(state["fault"]))
+                http.post(f"/axes/{axis}/reset")
+                time.sleep(0.2)
+            r = http.post(f"/axes/{axis}/move", json={"target_um": axis_targets[k]})
+            ids[axis].append(r.json()["move_id"] if r.status_code == 202 else "")
+            if r.status_code != 202:
+                refusals.append(f"{axis}: {r.status_code} {r.text[:200]}")
     time.sleep(MOVE_PERIOD_S + 0.5)
-    state = http.get("/state").json()
-    if state["mode"] in ("fault", "estop"):
-        faults.append(str(state["fault"]))
-    for move_id in ids:
-        if not move_id:
-            records.append({"status": "refused", "metrics": None})
-            continue
-        for _ in range(50):
-            record = http.get(f"/moves/{move_id}").json()
-            if record["status"] not in ("queued", "moving") and record["metrics"] is not None:
-                break
-            if record["status"] not in ("queued", "moving", "settled"):
-                break
-            time.sleep(0.05)
-        records.append(record)
+    per_axis = {}
+    for axis in targets:
+        state = http.get(f"/axes/{axis}/state").json()
+        if state["mode"] in ("fault", "estop"):
+            faults[axis].append(str(state["fault"]))
+        records = [_record(http, axis, move_id) for move_id in ids[axis]]
+        per_axis[axis] = _figures(records, faults[axis])
+    every = _figures(
+        [r for x in per_axis.values() for r in x.pop("records")],
+        [f for x in faults.values() for f in x],
+    )
+    every.pop("records")
+    return {**every, "refusals": refusals[:20], "per_axis": per_axis}
+
+
+def _record(http: httpx.Client, axis: str, move_id: str) -> dict[str, Any]:
+    if not move_id:
+        return {"status": "refused", "metrics": None}
+    record: dict[str, Any] = {}
+    for _ in range(50):
+        record = http.get(f"/axes/{axis}/moves/{move_id}").json()
+        if record["status"] not in ("queued", "moving") and record["metrics"] is not None:
+            break
+        if record["status"] not in ("queued", "moving", "settled"):
+            break
+        time.sleep(0.05)
+    return record
+
+
+def _figures(records: list[dict[str, Any]], faults: list[str]) -> dict[str, Any]:
     settle = []
     settled = 0
     for record in records:
@@ -173,17 +153,18 @@ def _moves(http: httpx.Client, targets: list[float]) -> dict[str, Any]:
             settle.append(s)
     arr = np.array(settle) if settle else np.array([np.nan])
     return {
-        "moves": len(targets),
+        "moves": len(records),
         "settled_within_1_5_s": settled,
-        "settled_share": settled / max(len(targets), 1),
+        "settled_share": settled / max(len(records), 1),
         "settle_p50_s": float(np.nanmedian(arr)),
         "settle_p95_s": float(np.nanpercentile(arr, 95)),
         "faults": len(faults),
         "fault_reasons": faults[:20],
+        "records": records,
     }
 
 
-def _stall(http: httpx.Client, emulator: _Process, freeze_s: float) -> dict[str, Any]:
+def _stall(http: httpx.Client, emulator: Emulator, freeze_s: float) -> dict[str, Any]:
     """Freeze the loop process mid-move for longer than the horizon; what the board did. A
     stall that could not be set up (the stage would not reset or move) is reported as such."""
     before = http.get("/state").json()
@@ -208,7 +189,7 @@ def _stall(http: httpx.Client, emulator: _Process, freeze_s: float) -> dict[str,
     }
     try:
         match = emulator.wait_for(HORIZON_LINE, 5.0)
-    except RuntimeError as exc:
+    except AssertionError as exc:
         return {"frozen_ms": freeze_s * 1e3, "error": str(exc), **setup}
     deadline = time.monotonic() + 60.0
     while time.monotonic() < deadline:  # the loop back (a new one, if it was replaced)
@@ -229,74 +210,83 @@ def _stall(http: httpx.Client, emulator: _Process, freeze_s: float) -> dict[str,
     }
 
 
+AXIS_NAMES = ("x", "y", "z", "a3", "a4", "a5", "a6", "a7")
+DIAGNOSTICS = (
+    "lag_median_ms",
+    "lag_p99_ms",
+    "lag_p999_ms",
+    "lag_max_ms",
+    "overruns",
+    "exchanges",
+    "late_exchanges",
+    "max_readings_per_exchange",
+    "pulses_dropped",
+    "loop_restarts",
+    "realtime_text",
+    "recorder_lost_samples",
+)
+
+
+def _horizon(diag: dict[str, Any]) -> dict[str, Any]:
+    link = diag.get("link") or {}
+    depths = {int(k): int(v) for k, v in (link.get("horizon_depths") or {}).items()}
+    played = sum(depths.values())
+    beyond = sum(v for k, v in depths.items() if k >= 3)
+    return {
+        "ticks_played": played,
+        "ticks_beyond_3": beyond,
+        "share_beyond_3": beyond / played if played else 0.0,
+        "deepest": max(depths) if depths else 0,
+        "depths": depths,
+    }
+
+
 def _run(
-    realtime: bool, targets: list[float], clients: int, hogs: int, tmp: Path, stall: bool
+    realtime: bool,
+    targets: dict[str, list[float]],
+    clients: int,
+    hogs: int,
+    tmp: Path,
+    stall: bool,
 ) -> dict[str, Any]:
+    """One console with an axis per emulator (a board each), the moves, the figures."""
     mode = "--realtime" if realtime else "--lockstep"
-    emulator = _Process([PY, "-m", "backend.cli", "emulator", "--port", "0", mode])
-    procs = [emulator]
+    procs: list[Process] = []
     hog_procs: list[subprocess.Popen[bytes]] = []
     stop = threading.Event()
     try:
-        port = int(emulator.wait_for(READY, 30.0).group(1))
+        emulators = {}
+        for axis in targets:
+            emulators[axis] = Emulator(mode)
+            procs.append(emulators[axis])
         data = tmp / ("rt" if realtime else "lock")
-        console = _Process(
-            [
-                PY,
-                "-m",
-                "backend.cli",
-                "serve",
-                "--port",
-                "0",
-                "--no-viser",
-                "--data-dir",
-                str(data),
-                "--stage",
-                f"tcp://127.0.0.1:{port}",
-            ]
+        config = tmp / f"console-{'rt' if realtime else 'lock'}.toml"
+        config.write_text(
+            "".join(f'[axes.{a}]\nstage = "{e.tcp_url}"\n' for a, e in emulators.items()),
+            encoding="utf-8",
         )
+        console = Console(data, "--no-viser", "--config", str(config))
         procs.append(console)
-        base = f"127.0.0.1:{console.wait_for(ADDRESS, 60.0).group(1)}"
+        base = console.host
         hog_procs = _hogs(hogs)
         thread, readers = _readers(base, clients, stop)
         with httpx.Client(base_url=f"http://{base}/api/v1", timeout=10.0) as http:
+            take_lease(http)  # the bench commands as a script does, with the lease's token
             time.sleep(1.0)
             result = _moves(http, targets)
-            diag = http.get("/diagnostics").json()
-            result["diagnostics"] = {
-                k: diag.get(k)
-                for k in (
-                    "lag_median_ms",
-                    "lag_p99_ms",
-                    "lag_p999_ms",
-                    "lag_max_ms",
-                    "overruns",
-                    "exchanges",
-                    "late_exchanges",
-                    "max_readings_per_exchange",
-                    "pulses_dropped",
-                    "loop_restarts",
-                    "realtime_text",
-                    "recorder_lost_samples",
-                )
-            }
-            link = diag.get("link") or {}
-            depths = {int(k): int(v) for k, v in (link.get("horizon_depths") or {}).items()}
-            played = sum(depths.values())
-            beyond = sum(v for k, v in depths.items() if k >= 3)
-            result["horizon"] = {
-                "ticks_played": played,
-                "ticks_beyond_3": beyond,
-                "share_beyond_3": beyond / played if played else 0.0,
-                "deepest": max(depths) if depths else 0,
-                "depths": depths,
-            }
+            diags = {a: http.get(f"/axes/{a}/diagnostics").json() for a in targets}
+            for axis, diag in diags.items():
+                result["per_axis"][axis]["diagnostics"] = {k: diag.get(k) for k in DIAGNOSTICS}
+                result["per_axis"][axis]["horizon"] = _horizon(diag)
+            first = next(iter(targets))
+            result["diagnostics"] = result["per_axis"][first]["diagnostics"]
+            result["horizon"] = result["per_axis"][first]["horizon"]
             stop.set()
             thread.join(5.0)
             result["ws_clients"] = clients
             result["ws_samples_lost"] = sum(r.get("lost", 0) for r in readers)
             if stall:
-                result["stall"] = _stall(http, emulator, 0.1)
+                result["stall"] = _stall(http, emulators[first], 0.1)
         return result
     finally:
         stop.set()
@@ -308,21 +298,28 @@ def _run(
 
 
 def run_bench(
-    minutes: float, clients: int = 20, hogs: int | None = None, lockstep_moves: int | None = None
+    minutes: float,
+    clients: int = 20,
+    hogs: int | None = None,
+    lockstep_moves: int | None = None,
+    axes: int = 1,
 ) -> dict[str, Any]:
     hogs = 2 if hogs is None else hogs
     count = max(2, round(minutes * 60.0 / MOVE_PERIOD_S))
     rng = np.random.default_rng(7)
-    targets = [float(v) for v in rng.uniform(20.0, 480.0, size=count)]
+    targets = {
+        name: [float(v) for v in rng.uniform(20.0, 480.0, size=count)] for name in AXIS_NAMES[:axes]
+    }
     with tempfile.TemporaryDirectory() as tmp_dir:
         tmp = Path(tmp_dir)
         rt = _run(True, targets, clients, hogs, tmp, stall=True)
-        lock_targets = targets[: lockstep_moves or count]
-        lock = _run(False, lock_targets, clients, hogs, tmp, stall=False)
+        n = lockstep_moves or count
+        lock = _run(False, {a: t[:n] for a, t in targets.items()}, clients, hogs, tmp, stall=False)
     ratio = rt["settle_p50_s"] / lock["settle_p50_s"] if lock["settle_p50_s"] else float("nan")
     return {
         "minutes": minutes,
         "hogs": hogs,
+        "axes": list(targets),
         "realtime": rt,
         "lockstep": lock,
         "settle_p50_ratio": ratio,
@@ -335,7 +332,8 @@ def format_table(r: dict[str, Any]) -> str:
     h = rt["horizon"]
     st = rt.get("stall", {})
     lines = [
-        f"emulator --realtime over TCP, {r['minutes']:g} min, a move every 1.5 s, "
+        f"{len(r['axes'])} axis(es), each on an emulator --realtime over TCP, "
+        f"{r['minutes']:g} min, a move every 1.5 s per axis, "
         f"{rt['ws_clients']} WebSocket clients, recorder on, {r['hogs']} CPU hogs:",
         f"  {'':<12} {'moves':>6} {'faults':>7} {'settled<=1.5s':>14} {'p50':>8} {'p95':>8}",
     ]
@@ -355,6 +353,17 @@ def format_table(r: dict[str, Any]) -> str:
         f"  WebSocket samples lost: {rt['ws_samples_lost']}; recorder lost samples: "
         f"{d['recorder_lost_samples']}; loop restarts: {d['loop_restarts']}",
     ]
+    if len(r["axes"]) > 1:
+        for axis, x in rt["per_axis"].items():
+            xd = x["diagnostics"]
+            lines.append(
+                f"  axis {axis}: {x['moves']} moves, {x['faults']} faults, "
+                f"{100 * x['settled_share']:.1f}% settled <= 1.5 s, p50 {x['settle_p50_s']:.3f} s, "
+                f"p95 {x['settle_p95_s']:.3f} s; lateness p99 {xd['lag_p99_ms']:.3f} ms, max "
+                f"{xd['lag_max_ms']:.1f} ms; horizon deepest {x['horizon']['deepest']} ticks"
+            )
+    if rt["refusals"]:
+        lines.append(f"  moves refused: {rt['refusals']}")
     if rt["fault_reasons"]:
         lines.append(f"  faults: {rt['fault_reasons']}")
     if st.get("error"):

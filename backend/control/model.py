@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from sim import StageParams
+from backend.hardware.sim_stage import Plant
 
 
 @dataclass(frozen=True, slots=True)
@@ -32,7 +32,7 @@ class NominalModel:
     sensor_max_m: float
 
     @classmethod
-    def from_params(cls, p: StageParams) -> NominalModel:
+    def from_params(cls, p: Plant) -> NominalModel:
         return cls(
             total_mass_kg=p.shaft_mass_kg + p.table_mass_kg,
             damping_ns_per_m=p.vcm_damping_ns_per_m,
@@ -54,7 +54,7 @@ class NominalModel:
 
     @classmethod
     def reference(cls) -> NominalModel:
-        return cls.from_params(StageParams.reference())
+        return cls.from_params(Plant.reference())
 
     # Coefficients of the paper's eq. 9 with shaft and table moving together.
     @property

@@ -11,6 +11,7 @@ from typing import Any
 
 from backend.hardware.stage import TICK_S, DrivePlan, Stage, StageFault
 from sim import ParameterError, SimStage, SimulatorStalled, StageParams
+from sim.vcm_alone import VcmAlone
 
 INJECTABLE = {
     "sensor_dropout": StageFault.SENSOR_MISSING,
@@ -24,6 +25,27 @@ _OUT_OF_RANGE = int(StageFault.SENSOR_OUT_OF_RANGE)
 _MISSING = int(StageFault.SENSOR_MISSING)
 _SIMULATOR = int(StageFault.SIMULATOR)
 _PZT_DRIVER = int(StageFault.PZT_DRIVER)
+
+
+Plant = StageParams  # a simulated plant's parameters, as code outside the adapter names them
+
+
+def plant_from_values(values: dict[str, Any] | None) -> StageParams:
+    """A plant from its TOML values (None: the reference plant)."""
+    return StageParams.from_mapping(values) if values else StageParams.reference()
+
+
+def vcm_alone(params: StageParams, seed: int, dt_s: float) -> VcmAlone:
+    """The VCM alone on the simulated bench (the paper's identification experiment)."""
+    return VcmAlone(params, seed, dt_s=dt_s)
+
+
+def benchmark_simulator(**options: Any) -> dict[str, Any]:
+    """The simulator's own benchmark (speed, accuracy against a reference solver)."""
+    from sim.benchmark import run_benchmark
+
+    result: dict[str, Any] = run_benchmark(**options)
+    return result
 
 
 class PlantError(ValueError):

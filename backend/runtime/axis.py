@@ -17,7 +17,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, Generic, Protocol, TypeVar
 
 from backend.records import Mode
 from backend.runtime import commands as cmd
@@ -49,6 +49,7 @@ class MoveRecord:
     end_seq: int = -1
     start_stage_s: float = math.nan
     actuated_mono: float = math.nan
+    released_mono: float = math.nan  # a coordinated move: the deadline of its first tick
     reason: str | None = None
     metrics: dict[str, Any] | None = None
 
@@ -71,15 +72,25 @@ class MoveRecord:
         }
 
 
-class MoveRegistry:
-    """The moves of one axis by id: every one still running, the last MOVES_KEPT finished."""
+class _Finishing(Protocol):
+    move_id: str
+
+    @property
+    def finished(self) -> bool: ...
+
+
+T = TypeVar("T", bound=_Finishing)
+
+
+class MoveRegistry(Generic[T]):
+    """Moves by id: every one still running, the last `keep` finished."""
 
     def __init__(self, keep: int = MOVES_KEPT) -> None:
-        self._moves: OrderedDict[str, MoveRecord] = OrderedDict()
+        self._moves: OrderedDict[str, T] = OrderedDict()
         self._keep = keep
         self._lock = threading.Lock()
 
-    def add(self, record: MoveRecord) -> None:
+    def add(self, record: T) -> None:
         with self._lock:
             self._moves[record.move_id] = record
             excess = len(self._moves) - self._keep
@@ -87,11 +98,11 @@ class MoveRegistry:
                 for key in [k for k, m in self._moves.items() if m.finished][:excess]:
                     del self._moves[key]
 
-    def get(self, move_id: str) -> MoveRecord | None:
+    def get(self, move_id: str) -> T | None:
         with self._lock:
             return self._moves.get(move_id)
 
-    def recent(self, count: int) -> list[MoveRecord]:
+    def recent(self, count: int) -> list[T]:
         with self._lock:
             return list(self._moves.values())[-count:]
 
@@ -114,7 +125,7 @@ class Axis:
         self.stage_spec = stage
         self.config = config
         self.sensor_min_m, self.sensor_max_m = sensor_range_m
-        self.moves = MoveRegistry()
+        self.moves: MoveRegistry[MoveRecord] = MoveRegistry()
         self._on_move_finished = on_move_finished or (lambda _m: None)
         self._on_replay = on_replay or (lambda _axis, _replay: None)
         self._answers: dict[int, tuple[threading.Event, list[cmd.Answer]]] = {}
@@ -146,7 +157,7 @@ class Axis:
         return self.loop.ready
 
     # --- commands ------------------------------------------------------------------------------
-    def move(self, target_m: float, client: str) -> MoveRecord:
+    def move(self, target_m: float, client: str, start_mono: float = 0.0) -> MoveRecord:
         record = MoveRecord(
             move_id=f"{next(self._ids):04d}-{time.time_ns() & 0xFFFFFF:06x}",
             axis=self.name,
@@ -156,7 +167,7 @@ class Axis:
             received_wall=time.time(),
         )
         self.moves.add(record)
-        self.loop.send(cmd.Move(record.move_id, target_m))
+        self.loop.send(cmd.Move(record.move_id, target_m, start_mono))
         return record
 
     def jog(self, velocity_m_s: float) -> None:
@@ -222,6 +233,10 @@ class Axis:
                 record.start_seq = event.start_seq
                 record.start_stage_s = event.stage_s
                 record.actuated_mono = wall
+        elif isinstance(event, cmd.MoveReleased):
+            record = self.moves.get(event.move_id)
+            if record is not None:
+                record.released_mono = event.due_mono
         elif isinstance(event, cmd.MoveEnded):
             record = self.moves.get(event.move_id)
             if record is not None:
@@ -264,3 +279,61 @@ class Axis:
                 start_time_s=t_s if math.isfinite(t_s) else 0.0,
             )
         return replace(spec, stage=stage, config=self.config, fault=reason)
+
+
+@dataclass(slots=True)
+class MoveGroup:
+    """A coordinated move: one move per axis, all started at the tick due at `start_mono`."""
+
+    move_id: str
+    client: str
+    start_mono: float
+    received_wall: float
+    moves: dict[str, MoveRecord]
+
+    @property
+    def status(self) -> str:
+        """queued or moving while any axis is; settled when every axis is; else how the
+        first axis that did not settle ended (failed before stopped before superseded)."""
+        statuses = [m.status for m in self.moves.values()]
+        if "moving" in statuses:
+            return "moving"
+        if "queued" in statuses:
+            return "queued"
+        for status in ("failed", "stopped", "superseded"):
+            if status in statuses:
+                return status
+        return "settled"
+
+    @property
+    def finished(self) -> bool:
+        return all(m.finished for m in self.moves.values())
+
+    def as_dict(self) -> dict[str, Any]:
+        released = [m.released_mono for m in self.moves.values() if math.isfinite(m.released_mono)]
+        spread_ms = (
+            (max(released) - min(released)) * 1e3 if len(released) == len(self.moves) else None
+        )
+        # From the common start to the last axis in position to the tolerance, each axis's
+        # settle time counted from its own first tick (the same tick, give or take the spread).
+        all_settled_s: float | None = None
+        if self.status == "settled" and spread_ms is not None:
+            ends: list[float] = []
+            for m in self.moves.values():
+                settle = (m.metrics or {}).get("settle_s")
+                if settle is None:
+                    ends = []
+                    break
+                ends.append(m.released_mono - self.start_mono + settle)
+            all_settled_s = max(ends) if ends else None
+        reasons = [f"{name}: {m.reason}" for name, m in self.moves.items() if m.reason]
+        return {
+            "move_id": self.move_id,
+            "status": self.status,
+            "client": self.client,
+            "targets_um": {name: um(m.target_m) for name, m in self.moves.items()},
+            "start_spread_ms": spread_ms,
+            "all_settled_s": all_settled_s,
+            "reason": "; ".join(reasons) or None,
+            "axes": {name: m.as_dict() for name, m in self.moves.items()},
+        }

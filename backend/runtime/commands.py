@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 from backend.records import Mode
 
 LIMIT_SLACK_M = 1e-12  # limits are compared to the picometre: float noise is not a violation
+SOFT_MARGIN_M = 5e-6  # default soft limits: the sensor's range less 5 um at each end
 
 
 @dataclass(frozen=True, slots=True)
@@ -30,6 +32,11 @@ class ServoConfig:
     # 150 V PZT impact stay well below it; a noisy or spiking sensor goes above.
     sensor_jump_m: float = 20e-6
 
+    @classmethod
+    def for_sensor(cls, sensor_min_m: float, sensor_max_m: float, **choices: Any) -> ServoConfig:
+        """The default configuration of an axis whose sensor reads this range."""
+        return cls(sensor_min_m + SOFT_MARGIN_M, sensor_max_m - SOFT_MARGIN_M, **choices)
+
     def within(self, position_m: float) -> bool:
         """Inside the soft limits (to the picometre: 485 um is inside 490 um less 5 um)."""
         return (
@@ -42,6 +49,9 @@ class ServoConfig:
 class Move:
     move_id: str
     target_m: float
+    # A coordinated move starts at the tick whose deadline (time.monotonic) reaches this, on
+    # every axis alike; 0: at once.
+    start_mono: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,6 +121,14 @@ class MoveStarted:
     start_m: float
     start_seq: int
     stage_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class MoveReleased:
+    """A timed move went to the servo at the tick due at due_mono (time.monotonic)."""
+
+    move_id: str
+    due_mono: float
 
 
 @dataclass(frozen=True, slots=True)

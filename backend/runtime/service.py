@@ -6,10 +6,11 @@ configuration, which need the loop's answer).
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -17,15 +18,18 @@ import numpy as np
 
 from backend.control.tunings import CONTROLLER_NAMES
 from backend.runtime.audit import AuditLog
-from backend.runtime.axis import Axis, MoveRecord, NoAnswer
-from backend.runtime.commands import ServoConfig
+from backend.runtime.axis import Axis, MoveGroup, MoveRecord, MoveRegistry, NoAnswer
+from backend.runtime.console_config import AxisSpec
 from backend.runtime.lease import Caller, ControlLease, Refused
+from backend.runtime.loopproc import LoopStartError
 from backend.runtime.recorder import Recorder
 from backend.runtime.servo import um
-from backend.runtime.worker import Ready, StageSpec
+from backend.runtime.worker import Ready
 
-SOFT_MARGIN_M = 5e-6
 MAX_JOG_SPEED_M_S = 5e-3
+# A coordinated move starts this long after it is accepted, at the same tick on every axis:
+# time enough for the command to reach each loop process, on a busy machine too.
+COORDINATED_LEAD_S = 0.02
 __all__ = ["AxisSpec", "ConsoleService", "InvalidInput", "NoAnswer", "Refused"]
 
 
@@ -37,16 +41,6 @@ class InvalidInput(ValueError):  # noqa: N818 - an HTTP 422, named as users see 
         super().__init__(message)
 
 
-@dataclass(frozen=True, slots=True)
-class AxisSpec:
-    """What the console needs to bring up one axis."""
-
-    name: str
-    stage: StageSpec
-    sensor_range_m: tuple[float, float]
-    config: ServoConfig | None = None  # None: the soft limits 5 um inside the sensor's range
-
-
 class ConsoleService:
     def __init__(self, axes: list[AxisSpec], data_dir: Path, rt_priority: int | None = 50) -> None:
         self.data_dir = data_dir
@@ -55,12 +49,10 @@ class ConsoleService:
         first = axes[0]
         self.recorder = Recorder(data_dir)
         for spec in axes:
-            lo, hi = spec.sensor_range_m
-            config = spec.config or ServoConfig(lo + SOFT_MARGIN_M, hi - SOFT_MARGIN_M)
             self.axes[spec.name] = Axis(
                 spec.name,
                 spec.stage,
-                config,
+                spec.config,
                 spec.sensor_range_m,
                 rt_priority,
                 self.recorder.move_finished,
@@ -68,6 +60,8 @@ class ConsoleService:
             )
         self.first = self.axes[first.name]
         self.lease = ControlLease(self.audit)
+        self.groups: MoveRegistry[MoveGroup] = MoveRegistry()
+        self._group_ids = itertools.count(1)
         self.started_wall = time.time()
         self.ready: dict[str, Ready] = {}
 
@@ -75,7 +69,12 @@ class ConsoleService:
         started: list[Axis] = []
         try:
             for axis in self.axes.values():
-                self.ready[axis.name] = axis.start()
+                try:
+                    self.ready[axis.name] = axis.start()
+                except LoopStartError as exc:
+                    url = axis.stage_spec.url
+                    stage = "the simulated stage" if url == "sim" else f"--stage {url}"
+                    raise LoopStartError(f"axis {axis.name}, {stage}: {exc}") from None
                 started.append(axis)
                 self.recorder.add_axis(axis.name, axis.ring)
         except BaseException:
@@ -170,6 +169,44 @@ class ConsoleService:
             target_um=um(target_m),
         )
         return record
+
+    def move_all(self, caller: Caller, targets_um: dict[str, float]) -> MoveGroup:
+        """A coordinated move: every axis named to its target, all starting at the same tick.
+        Every target and every axis's state is checked before any axis moves."""
+        if not targets_um:
+            raise InvalidInput("targets_um", "targets_um: name at least one axis")
+        for name in targets_um:
+            if name not in self.axes:
+                raise InvalidInput(
+                    f"targets_um.{name}",
+                    f"targets_um.{name}: no axis {name!r} (axes: {', '.join(self.axes)})",
+                )
+        for name, target in targets_um.items():
+            self._check_limits(self.axes[name], f"targets_um.{name}", target * 1e-6)
+        for name in targets_um:
+            self._check_state(self.axes[name], caller, "move")
+        self.lease.check(caller, "move")
+        start = time.monotonic() + COORDINATED_LEAD_S
+        group = MoveGroup(
+            move_id=f"m{next(self._group_ids):04d}-{time.time_ns() & 0xFFFFFF:06x}",
+            client=caller.name,
+            start_mono=start,
+            received_wall=time.time(),
+            moves={
+                name: self.axes[name].move(target * 1e-6, caller.name, start)
+                for name, target in targets_um.items()
+            },
+        )
+        self.groups.add(group)
+        self.audit.record(
+            caller.name,
+            "move",
+            "accepted",
+            move_id=group.move_id,
+            targets_um={n: m.target_m * 1e6 for n, m in group.moves.items()},
+            axis_moves={n: m.move_id for n, m in group.moves.items()},
+        )
+        return group
 
     def jog_velocity(
         self, caller: Caller, velocity_um_s: float, axis_name: str | None = None

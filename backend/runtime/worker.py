@@ -101,10 +101,9 @@ class StallReplay:
 
 def build_stage(spec: StageSpec) -> Stage:
     if spec.simulated:
-        from backend.hardware.sim_stage import SimulatedStage
-        from sim import StageParams
+        from backend.hardware.sim_stage import SimulatedStage, plant_from_values
 
-        params = StageParams.from_mapping(spec.plant) if spec.plant else StageParams.reference()
+        params = plant_from_values(spec.plant)
         return SimulatedStage(
             params,
             seed=spec.seed,
@@ -235,6 +234,7 @@ class _Clock:
         self.late = 0
         self.errors = 0
         self.pid = os.getpid()
+        self.timed: list[cmd.Move] = []  # coordinated moves waiting for their tick
 
     def run(self, sched: rtsched.Realtime) -> None:
         stage, servo, shared = self.stage, self.servo, self.shared
@@ -260,6 +260,7 @@ class _Clock:
         k = 0
         next_stats = 0.0
         perf, sleep, mono = time.perf_counter, time.sleep, time.monotonic
+        to_mono = mono() - perf()  # a deadline on the monotonic clock other processes read
         while self.running[0]:
             due = t0 + k * tick_s
             now = perf()
@@ -272,6 +273,8 @@ class _Clock:
                 self.overruns += 1
             if not self._inbox():
                 break
+            if self.timed:
+                self._release(due + to_mono)
             try:
                 stage.refresh()
                 n = stage.collect()
@@ -314,15 +317,22 @@ class _Clock:
         if rung != self.estop_seen:
             self.estop_seen = rung
             servo.command(cmd.Estop())
+            self._drop_timed("e-stop")
         rung = shared.stop_rung
         if rung != self.stop_seen:
             self.stop_seen = rung
             servo.command(cmd.Stop())
+            self._drop_timed("stop")
         try:
             while self.commands.poll():
                 c = self.commands.recv()
                 if isinstance(c, cmd.Shutdown):
                     return False
+                if isinstance(c, cmd.Move) and c.start_mono > 0.0:
+                    self.timed.append(c)
+                    continue
+                if isinstance(c, (cmd.Stop, cmd.Estop)) and self.timed:
+                    self._drop_timed("stop" if isinstance(c, cmd.Stop) else "e-stop")
                 try:
                     servo.command(c)
                 except (ValueError, NotImplementedError) as exc:
@@ -330,6 +340,30 @@ class _Clock:
         except (EOFError, OSError):
             return False  # the server is gone
         return True
+
+    def _drop_timed(self, why: str) -> None:
+        for move in self.timed:
+            self.outbox.put(
+                cmd.MoveEnded(
+                    move.move_id,
+                    "stopped",
+                    f"{why} before the move's start",
+                    self.shared.ring.next_seq,
+                    self.servo.time_s,
+                )
+            )
+        self.timed = []
+
+    def _release(self, due_mono: float) -> None:
+        """The timed moves whose tick this is, to the servo; the newest per axis wins, as
+        moves sent at once would (a Stop or E-STOP meanwhile drops them all)."""
+        ready = [m for m in self.timed if m.start_mono <= due_mono]
+        if not ready:
+            return
+        self.timed = [m for m in self.timed if m.start_mono > due_mono]
+        for move in ready:
+            self.servo.command(move)
+            self.outbox.put(cmd.MoveReleased(move.move_id, due_mono))
 
     def _publish(self, lag_s: float, now_mono: float) -> None:
         servo, shared = self.servo, self.shared

@@ -12,17 +12,17 @@ from typing import Any
 
 import numpy as np
 
+from backend.hardware.sim_stage import Plant
 from backend.runtime.metrics import MoveMetrics
 from backend.scenario.runner import paper_targets, random_targets, run_moves, warm_up
-from sim import StageParams
 
 PAPER_FORWARD_S, PAPER_BACKWARD_S = 1.28, 1.43
 
 
-def robustness_plants() -> dict[str, StageParams]:
-    ref = StageParams.reference()
+def robustness_plants() -> dict[str, Plant]:
+    ref = Plant.reference()
 
-    def friction(scale: float) -> StageParams:
+    def friction(scale: float) -> Plant:
         return ref.replace(
             coulomb_friction_n=ref.coulomb_friction_n * scale,
             static_friction_n=ref.static_friction_n * scale,

@@ -15,11 +15,11 @@ from pathlib import Path
 from typing import Any
 
 from backend.control.tunings import CONTROLLER_NAMES
+from backend.hardware.sim_stage import Plant
+from backend.runtime.commands import ServoConfig
 from backend.scenario.report import summary, write_figure, write_telemetry_csv
 from backend.scenario.runner import RunResult, paper_targets, random_targets, run_moves, warm_up
-from sim import StageParams
 
-SOFT_MARGIN_M = 5e-6  # soft limits: the sensor range less 5 um at each end
 MIN_WINDOW_S = 0.3
 MAX_WINDOW_S = 60.0
 MAX_MOVES = 10_000
@@ -37,13 +37,14 @@ class Plan:
     start_m: float
 
 
-def soft_limits(params: StageParams) -> tuple[float, float]:
-    return params.sensor_min_m + SOFT_MARGIN_M, params.sensor_max_m - SOFT_MARGIN_M
+def soft_limits(params: Plant) -> tuple[float, float]:
+    config = ServoConfig.for_sensor(params.sensor_min_m, params.sensor_max_m)
+    return config.soft_min_m, config.soft_max_m
 
 
 def plan(
     name: str,
-    params: StageParams,
+    params: Plant,
     *,
     count: int | None,
     seed: int | None,
@@ -138,7 +139,7 @@ def _progress(done: int, total: int) -> None:
     )
 
 
-def execute(p: Plan, controller: str, params: StageParams, seed: int) -> RunResult:
+def execute(p: Plan, controller: str, params: Plant, seed: int) -> RunResult:
     warm_up(params)
     return run_moves(
         controller,

@@ -25,8 +25,6 @@ from backend.runtime.metrics import MoveMetrics, move_metrics
 from backend.runtime.servo import Servo
 from backend.runtime.telemetry import TelemetryRing
 
-SOFT_MARGIN_M = 5e-6  # soft limits: the sensor range less 5 um at each end
-
 
 @dataclass
 class Telemetry:
@@ -56,11 +54,8 @@ class RunResult:
 
 def servo_config(params: Any, controller: str, tol_m: float) -> cmd.ServoConfig:
     """The console's default configuration of an axis on this plant."""
-    return cmd.ServoConfig(
-        params.sensor_min_m + SOFT_MARGIN_M,
-        params.sensor_max_m - SOFT_MARGIN_M,
-        tolerance_m=tol_m,
-        controller=controller,
+    return cmd.ServoConfig.for_sensor(
+        params.sensor_min_m, params.sensor_max_m, tolerance_m=tol_m, controller=controller
     )
 
 

@@ -193,20 +193,28 @@ function push(s) {
 }
 
 let backoff = 250;
-function connect() {
-  const ws = new WebSocket(socketUrl("/ws/telemetry", { ack: "1" }));
+// The page shows the console's first axis (the one its one-axis routes act on): its name
+// comes from GET /axes, and the socket carries that axis only.
+let firstAxis = null;
+async function connect() {
+  const retry = () => { setTimeout(connect, backoff); backoff = Math.min(backoff * 2, 3000); };
+  if (firstAxis === null) {
+    try { firstAxis = (await api("GET", "/axes"))[0].name; } catch (e) { retry(); return; }
+  }
+  const ws = new WebSocket(socketUrl("/ws/telemetry", { ack: "1", axes: firstAxis }));
   ws.onopen = () => { backoff = 250; };
   ws.onmessage = (m) => {
-    const samples = JSON.parse(m.data).samples;
+    const message = JSON.parse(m.data);
+    const samples = message.samples;
     for (const s of samples) push(s);
     if (samples.length) {
       latest = samples[samples.length - 1]; lastMessage = performance.now();
       // Acknowledged once drawn into the history: a page that falls behind (a busy tab) gets
       // the newest samples when it catches up, never a backlog of stale ones.
-      ws.send(JSON.stringify({ ack: latest.seq }));
+      ws.send(JSON.stringify({ ack: latest.seq, axis: message.axis }));
     }
   };
-  ws.onclose = () => { setTimeout(connect, backoff); backoff = Math.min(backoff * 2, 3000); };
+  ws.onclose = retry;
   ws.onerror = () => ws.close();
 }
 connect();

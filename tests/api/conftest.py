@@ -1,20 +1,11 @@
-"""Real console servers for the API tests: `piezo-console serve` as a subprocess on 127.0.0.1.
-
-Each server is started with `--port 0`; the port is read from the one address line it prints
-once it listens. Teardown sends SIGTERM and waits, and kills the process only if it hangs.
+"""Real console servers for the API tests: `piezo-console serve` as a subprocess on 127.0.0.1,
+started by the harness the benchmarks use (backend.benchmarks.harness). Teardown sends SIGTERM
+and waits, and kills the process only if it hangs.
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
-import os
-import queue
-import re
-import signal
-import subprocess
-import sys
-import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -23,10 +14,8 @@ from typing import Any
 import httpx
 import pytest
 
-REPO = Path(__file__).resolve().parents[2]
-ADDRESS = re.compile(r"^piezo-console: console at http://127\.0\.0\.1:(\d+)/")
-START_TIMEOUT_S = 60.0
-STOP_TIMEOUT_S = 15.0
+from backend.benchmarks.harness import Console
+
 CLIENT_ID = "operator"
 REST_MODES = ("idle", "holding")
 # "Within 10 nm" as the loop judges it (one sensor step), whatever the float rounding.
@@ -35,69 +24,9 @@ TOLERANCE_UM = TOLERANCE_NM * 1e-3
 MODES = ("idle", "rough", "precision", "holding", "jogging", "stopping", "fault", "estop")
 
 
-class Server:
-    """One `piezo-console serve` process and what it printed."""
-
-    def __init__(self, data_dir: Path, *extra: str) -> None:
-        self.data_dir = data_dir
-        self.data_dir.mkdir(parents=True, exist_ok=True)
-        env = {k: v for k, v in os.environ.items() if k != "PIEZO_CONSOLE_TOKEN"}
-        env["PYTHONUNBUFFERED"] = "1"
-        args = [sys.executable, "-m", "backend.cli", "serve", "--port", "0"]
-        args += ["--data-dir", str(data_dir), *extra]
-        self.proc = subprocess.Popen(
-            args,
-            cwd=REPO,
-            env=env,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        self.stdout: list[str] = []
-        self.stderr: list[str] = []
-        self._lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
-        assert self.proc.stdout is not None and self.proc.stderr is not None
-        self._readers = [
-            threading.Thread(target=self._drain, args=(self.proc.stdout, self.stdout, True)),
-            threading.Thread(target=self._drain, args=(self.proc.stderr, self.stderr, False)),
-        ]
-        for t in self._readers:
-            t.daemon = True
-            t.start()
-        self.port = self._wait_for_address()
-        self.base_url = f"http://127.0.0.1:{self.port}"
-        self.ws_url = f"ws://127.0.0.1:{self.port}"
-
-    def _drain(self, stream: Any, into: list[str], announce: bool) -> None:
-        for line in stream:
-            into.append(line)
-            if announce:
-                self._lines.put(line)
-        if announce:
-            self._lines.put(None)
-
-    def _wait_for_address(self) -> int:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                self.kill()
-                raise AssertionError(f"no address line within {START_TIMEOUT_S} s: {self.log()}")
-            try:
-                line = self._lines.get(timeout=left)
-            except queue.Empty:
-                continue
-            if line is None:
-                self.proc.wait(STOP_TIMEOUT_S)
-                self._close_streams()
-                raise AssertionError(f"server exited before listening: {self.log()}")
-            match = ADDRESS.match(line)
-            if match:
-                return int(match.group(1))
-
-    def log(self) -> str:
-        return f"stdout={''.join(self.stdout)!r} stderr={''.join(self.stderr)!r}"
+class Server(Console):
+    """One `piezo-console serve` process (backend.benchmarks.harness), with HTTP clients of
+    its API."""
 
     def client(
         self, client_id: str | None = CLIENT_ID, *, keep_lease: bool = True, **headers: str
@@ -111,41 +40,6 @@ class Server:
         if keep_lease:
             client.event_hooks["response"] = [lambda r: _keep_lease(client, r)]
         return client
-
-    @property
-    def running(self) -> bool:
-        return self.proc.poll() is None
-
-    def terminate(self, timeout_s: float = STOP_TIMEOUT_S) -> int:
-        """SIGTERM and wait; SIGKILL if it does not exit in time. Returns the exit status."""
-        if self.running:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.kill()
-        self.proc.wait()
-        self._close_streams()
-        return self.proc.returncode
-
-    def kill(self) -> int:
-        if self.running:
-            self.proc.kill()
-        self.proc.wait()
-        self._close_streams()
-        return self.proc.returncode
-
-    def _close_streams(self) -> None:
-        for t in self._readers:
-            t.join(5.0)
-        for stream in (self.proc.stdout, self.proc.stderr):
-            if stream is not None and not stream.closed:
-                stream.close()
-
-    def audit(self) -> list[dict[str, Any]]:
-        path = self.data_dir / "audit.jsonl"
-        lines = path.read_text(encoding="utf-8").splitlines()
-        return [json.loads(line) for line in lines if line.strip()]
 
 
 def _keep_lease(client: httpx.Client, response: httpx.Response) -> None:

@@ -6,9 +6,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
-import subprocess
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -16,7 +13,8 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.api.conftest import REPO, Server, get_state, move, wait_for_move
+from backend.benchmarks.harness import Process, cli
+from tests.api.conftest import Server, get_state, move, wait_for_move
 
 COLUMNS = {"t_s", "target_um", "position_um", "vcm_voltage_v", "pzt_voltage_v", "mode"}
 
@@ -110,25 +108,14 @@ def test_docs_page_and_openapi_list_the_api(shared_server: Server) -> None:
 def test_serving_a_network_address_without_a_token_exits_2_before_binding(
     tmp_path: Path,
 ) -> None:
-    env = {k: v for k, v in os.environ.items() if k != "PIEZO_CONSOLE_TOKEN"}
     data_dir = tmp_path / "never-created"
-    args = [sys.executable, "-m", "backend.cli", "serve", "--host", "0.0.0.0", "--port", "0"]
-    proc = subprocess.Popen(
-        [*args, "--data-dir", str(data_dir)],
-        cwd=REPO,
-        env=env,
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = Process(cli("serve", "--host", "0.0.0.0", "--port", "0", "--data-dir", str(data_dir)))
     try:
-        stdout, stderr = proc.communicate(timeout=30)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.communicate()
+        status = proc.wait(30)
+    except AssertionError:
         pytest.fail("serve --host 0.0.0.0 without a token did not exit: it is serving")
-    assert proc.returncode == 2
+    stdout, stderr = "".join(proc.stdout), "".join(proc.stderr)
+    assert status == 2
     assert stdout == ""  # never printed a listening address
     lines = stderr.strip().splitlines()
     assert len(lines) == 1 and "token" in lines[0] and "0.0.0.0" in lines[0], stderr

@@ -28,7 +28,7 @@ def test_telemetry_streams_every_sample_in_order_at_1_khz(
         moving = move(api, target_um=222.0)
         while time.monotonic() - started < 2.0:
             message = json.loads(ws.recv(timeout=5.0))
-            assert set(message) == {"samples"}
+            assert set(message) == {"axis", "samples"} and message["axis"] == "x"
             messages.append(message["samples"])
         elapsed = time.monotonic() - started
     assert wait_for_move(api, moving)["status"] == "settled"

@@ -78,3 +78,60 @@ def test_bench_sim_speed_only_prints_figures() -> None:
     # The pattern goes ~440 um out and ~340 um back and ends between the two holds.
     assert 100 < result["final_position_um"] < 250
     assert result["integrator"]["linear_steps"] > 0
+
+
+def test_bench_server_drives_every_axis_with_moves_the_console_accepts() -> None:
+    done = run(
+        "bench",
+        "server",
+        "--axes",
+        "2",
+        "--clients",
+        "2",
+        "--seconds",
+        "5",
+        "--idle-seconds",
+        "1",
+        "--json",
+    )
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    assert result["axes"] == ["x", "y"]
+    assert result["moves"] >= 8 and result["moves_refused"] == 0, result["refusals"]
+    for axis in ("x", "y"):
+        per = result["per_axis"][axis]
+        assert per["ticks"] > 4000 and per["samples_lost_per_client"] == [0, 0], (axis, per)
+
+
+def test_bench_realtime_moves_a_board_on_its_own_clock_and_shows_the_stall() -> None:
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "backend.cli",
+            "bench",
+            "realtime",
+            "--minutes",
+            "0.1",
+            "--hogs",
+            "0",
+            "--clients",
+            "2",
+            "--lockstep-moves",
+            "2",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    rt = result["realtime"]
+    assert rt["moves"] == 4 and rt["faults"] == 0 and rt["settled_share"] == 1.0, rt
+    assert result["lockstep"]["settled_share"] == 1.0, result["lockstep"]
+    stall = rt["stall"]
+    assert "error" not in stall, stall
+    assert stall["zeroed_after_ms"] <= 51, stall
+    assert "played the last command of its plan" in stall["fault"], stall

@@ -11,14 +11,7 @@ Screenshots of the states the tests reach go to artifacts/screenshots/ (gitignor
 
 from __future__ import annotations
 
-import os
-import queue
 import re
-import signal
-import subprocess
-import sys
-import threading
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -27,111 +20,21 @@ import pytest
 from playwright.sync_api import Browser, ConsoleMessage, Error, Page, Playwright, sync_playwright
 
 from backend.benchmarks.console import CHROMIUM, CHROMIUM_ARGS
+from backend.benchmarks.harness import REPO, ProcessExited
+from backend.benchmarks.harness import Console as HarnessConsole
 
-REPO = Path(__file__).resolve().parents[2]
 SCREENSHOTS = REPO / "artifacts" / "screenshots"
-ADDRESS = re.compile(r"^piezo-console: console at http://127\.0\.0\.1:(\d+)/")
-START_TIMEOUT_S = 60.0
-STOP_TIMEOUT_S = 15.0
 PAGE_TIMEOUT_MS = 15_000
 
 
-class Server:
-    """One `piezo-console serve` process on 127.0.0.1 and what it printed."""
+class Server(HarnessConsole):
+    """One `piezo-console serve` process on 127.0.0.1 (backend.benchmarks.harness)."""
 
     def __init__(self, data_dir: Path, port: int = 0, viser: bool = False) -> None:
-        self.data_dir = data_dir
-        data_dir.mkdir(parents=True, exist_ok=True)
-        env = {k: v for k, v in os.environ.items() if k != "PIEZO_CONSOLE_TOKEN"}
-        env["PYTHONUNBUFFERED"] = "1"
-        args = [sys.executable, "-m", "backend.cli", "serve", "--port", str(port)]
-        args += ["--data-dir", str(data_dir)] + ([] if viser else ["--no-viser"])
-        self.proc = subprocess.Popen(
-            args,
-            cwd=REPO,
-            env=env,
-            stdin=subprocess.DEVNULL,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        self.stdout: list[str] = []
-        self.stderr: list[str] = []
-        self._lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
-        assert self.proc.stdout is not None and self.proc.stderr is not None
-        self._readers = [
-            threading.Thread(target=self._drain, args=(self.proc.stdout, self.stdout, True)),
-            threading.Thread(target=self._drain, args=(self.proc.stderr, self.stderr, False)),
-        ]
-        for t in self._readers:
-            t.daemon = True
-            t.start()
-        self.port = self._wait_for_address()
-        self.url = f"http://127.0.0.1:{self.port}/"
-
-    def _drain(self, stream: Any, into: list[str], announce: bool) -> None:
-        for line in stream:
-            into.append(line)
-            if announce:
-                self._lines.put(line)
-        if announce:
-            self._lines.put(None)
-
-    def _wait_for_address(self) -> int:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                self.kill()
-                raise AssertionError(f"no address line within {START_TIMEOUT_S} s: {self.log()}")
-            try:
-                line = self._lines.get(timeout=left)
-            except queue.Empty:
-                continue
-            if line is None:
-                self.proc.wait(STOP_TIMEOUT_S)
-                self._close_streams()
-                raise ServerExitedError(f"server exited before listening: {self.log()}")
-            match = ADDRESS.match(line)
-            if match:
-                return int(match.group(1))
-
-    def log(self) -> str:
-        return f"stdout={''.join(self.stdout)!r} stderr={''.join(self.stderr)!r}"
-
-    @property
-    def running(self) -> bool:
-        return self.proc.poll() is None
-
-    def terminate(self, timeout_s: float = STOP_TIMEOUT_S) -> int:
-        """SIGTERM and wait; SIGKILL only if it hangs. Returns the exit status."""
-        if self.running:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.kill()
-        self.proc.wait()
-        self._close_streams()
-        return self.proc.returncode
-
-    def kill(self) -> int:
-        if self.running:
-            self.proc.kill()
-        self.proc.wait()
-        self._close_streams()
-        return self.proc.returncode
-
-    def _close_streams(self) -> None:
-        for t in self._readers:
-            t.join(5.0)
-        for stream in (self.proc.stdout, self.proc.stderr):
-            if stream is not None and not stream.closed:
-                stream.close()
+        super().__init__(data_dir, *([] if viser else ["--no-viser"]), port=port)
 
 
-class ServerExitedError(AssertionError):
-    """The server process ended before it printed its address (e.g. the port was taken)."""
+ServerExitedError = ProcessExited  # the server ended before it listened (e.g. port taken)
 
 
 @pytest.fixture

@@ -8,11 +8,14 @@ import concurrent.futures
 import itertools
 import math
 import time
+from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 
+from backend.benchmarks.server import write_console_toml
 from backend.client import (
     AsyncConsoleClient,
     AuthError,
@@ -219,3 +222,51 @@ def test_the_async_client_moves_refuses_and_streams(server: Server) -> None:
     assert "soft limits" in refused
     assert [s["seq"] for s in samples] == list(range(samples[0]["seq"], samples[0]["seq"] + 100))
     assert all(abs(s["position_um"] - 77.7) <= TOLERANCE_UM for s in samples)
+
+
+@pytest.fixture
+def xy_server(tmp_path: Path) -> Iterator[Server]:
+    config = tmp_path / "console.toml"
+    write_console_toml(config, 2)
+    server = Server(tmp_path / "data", "--no-viser", "--config", str(config))
+    yield server
+    server.terminate()
+
+
+def test_an_axis_view_and_a_coordinated_move_on_a_two_axis_console(xy_server: Server) -> None:
+    with ConsoleClient(xy_server.base_url, client_id="xy-script") as console:
+        assert [a["name"] for a in console.axes()] == ["x", "y"]
+        y = console.axis("y")
+        assert y.axis_name == "y" and console.axis_name is None
+        metrics = y.move(target_um=210.0)
+        assert abs(metrics["final_error_nm"]) <= TOLERANCE_NM
+        assert y.state()["position_um"] == pytest.approx(210.0, abs=TOLERANCE_UM)
+        assert console.state()["target_um"] is None  # the first axis, x, did not move
+        y.set_config(soft_max_um=300.0)
+        with pytest.raises(ValidationError, match="300"):
+            y.move(target_um=350.0)
+        assert console.config()["soft_max_um"] == pytest.approx(485.0)
+
+        record = console.move_all({"x": 40.0, "y": 120.0})
+        assert record["status"] == "settled" and record["start_spread_ms"] < 1.0
+        for axis, target in (("x", 40.0), ("y", 120.0)):
+            assert abs(record["axes"][axis]["metrics"]["final_error_nm"]) <= TOLERANCE_NM
+            view = console.axis(axis)
+            assert view.state()["position_um"] == pytest.approx(target, abs=TOLERANCE_UM)
+        with pytest.raises(ValidationError, match=r"targets_um\.y"):
+            console.move_all({"x": 100.0, "y": 400.0})  # beyond y's 300 um: nothing moves
+        assert console.state()["target_um"] == pytest.approx(40.0)
+
+        samples = []
+        for sample in console.telemetry():
+            samples.append(sample)
+            if {s["axis"] for s in samples} == {"x", "y"} and len(samples) >= 200:
+                break
+        only_y = []
+        for sample in y.telemetry():
+            only_y.append(sample)
+            if len(only_y) == 50:
+                break
+        assert {s["axis"] for s in only_y} == {"y"}
+        y.close()  # a view closes nothing
+        assert console.health() == {"status": "ok"}

@@ -15,9 +15,9 @@ from backend.control.identification import (
     RecursiveLeastSquares,
     electrical_regression,
     estimate_vcm_parameters,
-    identify,
     mechanical_regression,
 )
+from backend.scenario.identify import identify
 from sim import StageParams
 from sim.vcm_alone import VcmAlone
 

@@ -3,17 +3,13 @@
 
 from __future__ import annotations
 
-import re
-import signal
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Iterator
-from pathlib import Path
 from typing import Any
 
 import pytest
 
+from backend.benchmarks.harness import Emulator
 from backend.hardware.stage import DrivePlan, Stage, StageReading
 from backend.records import Mode
 from backend.runtime.axis import Axis, MoveRecord
@@ -22,44 +18,6 @@ from backend.runtime.shared import StateView
 from backend.runtime.telemetry import TelemetryRing
 from backend.runtime.worker import StageSpec
 from tests.api.conftest import start_server  # noqa: F401 - the console server fixture
-
-REPO = Path(__file__).resolve().parents[2]
-READY = re.compile(r"ready on tcp://127\.0\.0\.1:(\d+)(?: serial://(\S+))? \((\w+)\)")
-
-
-class Emulator:
-    """One `piezo-console emulator` process; `tcp_url` and, with --serial, `serial_url`."""
-
-    def __init__(self, *args: str, port: int = 0) -> None:
-        cmd = [sys.executable, "-m", "backend.cli", "emulator", "--port", str(port), *args]
-        self.proc = subprocess.Popen(
-            cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-        )
-        assert self.proc.stdout is not None
-        line = self.proc.stdout.readline()
-        match = READY.search(line)
-        if match is None:
-            self.proc.kill()
-            _, err = self.proc.communicate()
-            raise AssertionError(f"emulator did not start: {line!r} {err!r}")
-        self.port = int(match.group(1))
-        self.tcp_url = f"tcp://127.0.0.1:{self.port}"
-        self.serial_url = f"serial://{match.group(2)}" if match.group(2) else None
-
-    def url(self, link: str) -> str:
-        url = self.tcp_url if link == "tcp" else self.serial_url
-        assert url is not None
-        return url
-
-    def stop(self, sig: int = signal.SIGTERM) -> str:
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        try:
-            out, _ = self.proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            out, _ = self.proc.communicate()
-        return out
 
 
 @pytest.fixture

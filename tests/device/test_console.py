@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from backend.benchmarks.harness import REPO
 from tests.api.conftest import (
     TOLERANCE_NM,
     Server,
@@ -17,7 +18,7 @@ from tests.api.conftest import (
     move_and_settle,
     wait_for_state,
 )
-from tests.device.conftest import REPO, Emulator
+from tests.device.conftest import Emulator
 
 pytestmark = pytest.mark.timeout(120)
 SERVE = (sys.executable, "-m", "backend.cli", "serve", "--port", "0", "--no-viser")

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from backend.benchmarks.server import write_console_toml
 from backend.client import ConsoleClient
 from tests.api.conftest import TOLERANCE_NM, Server
 
@@ -112,3 +113,41 @@ def test_the_curl_example_works_with_a_token(tmp_path: Path) -> None:
         assert refused.returncode != 0 and "401" in refused.stderr
     finally:
         server.terminate()
+
+
+def test_the_xy_raster_settles_every_point_on_both_axes_and_draws_the_grid(
+    tmp_path: Path,
+) -> None:
+    config = tmp_path / "console.toml"
+    write_console_toml(config, 2)
+    server = Server(tmp_path / "data", "--no-viser", "--config", str(config))
+    try:
+        picture = tmp_path / "raster_xy.png"
+        args = [sys.executable, str(EXAMPLES / "raster_xy.py"), "--url", server.base_url]
+        args += ["--cols", "3", "--rows", "2", "--low", "60", "--high", "300"]
+        result = json.loads(run([*args, "--plot", str(picture), "--json"], tmp_path).stdout)
+        assert [(p["x_um"], p["y_um"]) for p in result["points"]] == [
+            (60.0, 60.0),
+            (180.0, 60.0),
+            (300.0, 60.0),
+            (300.0, 300.0),
+            (180.0, 300.0),
+            (60.0, 300.0),
+        ]
+        summary = result["summary"]
+        assert summary["settled"] == 6 and summary["worst_abs_error_nm"] <= TOLERANCE_NM
+        assert 0.0 < summary["median_all_settled_s"] <= summary["worst_all_settled_s"] < 2.0
+        assert picture.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and picture.stat().st_size > 10_000
+        assert lease_holder(server) is None  # it gave control back
+    finally:
+        server.terminate()
+
+
+def test_the_xy_raster_says_what_is_missing_on_a_one_axis_console(
+    server: Server, tmp_path: Path
+) -> None:
+    args = [sys.executable, str(EXAMPLES / "raster_xy.py"), "--url", server.base_url]
+    done = subprocess.run(
+        args, cwd=tmp_path, capture_output=True, text=True, timeout=60, check=False
+    )
+    assert done.returncode == 2 and "no axis 'y'" in done.stderr, done.stderr

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 from pydantic import ValidationError
 
-from backend.api.deps import AuthDep, CallerDep, ServiceDep, client_name, ws_token_ok
+from backend.api.deps import AuthDep, AxisDep, CallerDep, ServiceDep, client_name, ws_token_ok
 from backend.api.errors import responses
 from backend.api.schemas import JogVelocity, Status
 from backend.api.wsinput import receive_json
@@ -22,9 +22,11 @@ router = APIRouter(tags=["jog"])
     response_model=Status,
     responses=responses(409, 422),
 )
-def jog_continuous(body: JogVelocity, service: ServiceDep, caller: CallerDep) -> dict[str, str]:
+def jog_continuous(
+    body: JogVelocity, service: ServiceDep, caller: CallerDep, axis: AxisDep
+) -> dict[str, str]:
     """Jog at velocity_um_s; it stops by itself unless renewed within 0.5 s."""
-    service.jog_velocity(caller, body.velocity_um_s)
+    service.jog_velocity(caller, body.velocity_um_s, axis)
     return {"status": "jogging" if body.velocity_um_s else "stopping"}
 
 
@@ -35,9 +37,9 @@ def jog_continuous(body: JogVelocity, service: ServiceDep, caller: CallerDep) ->
     response_model=Status,
     responses=responses(),
 )
-def jog_stop(service: ServiceDep, caller: CallerDep) -> dict[str, str]:
+def jog_stop(service: ServiceDep, caller: CallerDep, axis: AxisDep) -> dict[str, str]:
     """End a continuous jog (any client: a stop)."""
-    service.jog_stop(caller)
+    service.jog_stop(caller, axis)
     return {"status": "stopping"}
 
 
@@ -47,12 +49,18 @@ async def jog_socket(websocket: WebSocket) -> None:
     messages stop or the socket closes. {"command": "stop"} and {"command": "estop"} work for
     anyone, lease or not. Replies {"ok": true} (with "lease_token" when the lease was taken)
     or {"error": "..."}. Query: token (the console's), lease (the lease token), client (a
-    display name). Binary, oversized or malformed frames close the socket with 1003, 1009 or
-    1007 and the reason."""
+    display name), axis (the axis it jogs: the first by default; also at
+    /api/v1/axes/{axis}/ws/jog). Binary, oversized or malformed frames close the socket with
+    1003, 1009 or 1007 and the reason."""
     service = websocket.app.state.console
     params = websocket.query_params
     if not ws_token_ok(websocket):
         await websocket.close(code=4401, reason="missing or wrong token")
+        return
+    axis = websocket.path_params.get("axis") or params.get("axis") or None
+    if axis is not None and axis not in service.axes:
+        await websocket.accept()  # first, so that the client reads the close's reason
+        await websocket.close(code=4404, reason=f"no axis {axis[:16]!r}")
         return
     peer = websocket.client.host if websocket.client else "unknown"
     name, _ = client_name(params.get("client"), f"ws@{peer}")
@@ -70,12 +78,12 @@ async def jog_socket(websocket: WebSocket) -> None:
                 await websocket.send_json({"ok": True})
                 continue
             if command == "stop":
-                service.stop(caller)
+                service.stop(caller, axis)
                 await websocket.send_json({"ok": True})
                 continue
             try:
                 body = JogVelocity.model_validate(data)
-                service.jog_velocity(caller, body.velocity_um_s)
+                service.jog_velocity(caller, body.velocity_um_s, axis)
             except (ValidationError, InvalidInput, Refused) as exc:
                 await websocket.send_json({"error": str(exc)})
                 continue
@@ -86,4 +94,4 @@ async def jog_socket(websocket: WebSocket) -> None:
     except WebSocketDisconnect:
         pass
     finally:
-        service.jog_stop(caller)
+        service.jog_stop(caller, axis)

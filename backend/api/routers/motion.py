@@ -6,11 +6,12 @@ from __future__ import annotations
 from fastapi import APIRouter, status
 from pydantic import BaseModel
 
-from backend.api.deps import AuthDep, CallerDep, ServiceDep
+from backend.api.deps import AuthDep, AxisDep, CallerDep, ServiceDep
 from backend.api.errors import responses
 from backend.records import Mode
 
 router = APIRouter(tags=["motion"])
+estop_router = APIRouter(tags=["motion"])  # of the console: E-STOP stops every axis
 
 
 class Accepted(BaseModel):
@@ -28,14 +29,15 @@ class ResetResult(BaseModel):
     response_model=Accepted,
     responses=responses(),
 )
-def stop(service: ServiceDep, caller: CallerDep) -> dict[str, str]:
-    """Halt and hold where each axis can come to rest. Any client may stop the stage; the
-    request's headers and body are never judged (a malformed one is logged)."""
-    service.stop(caller)
+def stop(service: ServiceDep, caller: CallerDep, axis: AxisDep) -> dict[str, str]:
+    """Halt and hold where the table can come to rest: every axis (/api/v1/stop), or one
+    (/api/v1/axes/{axis}/stop). Any client may stop the stage; the request's headers and
+    body are never judged (a malformed one is logged)."""
+    service.stop(caller, axis)
     return {"status": "stopping"}
 
 
-@router.post(
+@estop_router.post(
     "/estop",
     status_code=status.HTTP_202_ACCEPTED,
     dependencies=[AuthDep],
@@ -56,7 +58,8 @@ def estop(service: ServiceDep, caller: CallerDep) -> dict[str, str]:
     response_model=ResetResult,
     responses=responses(409, 503),
 )
-def reset(service: ServiceDep, caller: CallerDep) -> dict[str, str]:
-    """Clear a fault or an e-stop: the stage comes back idle (or jogs back into the sensor's
-    range). 409 with the reason when the stage still reports the fault."""
-    return service.reset(caller)
+def reset(service: ServiceDep, caller: CallerDep, axis: AxisDep) -> dict[str, str]:
+    """Clear a fault or an e-stop of every axis (/api/v1/reset) or of one: the stage comes
+    back idle (or jogs back into the sensor's range). 409 with the reason when the stage
+    still reports the fault."""
+    return service.reset(caller, axis)

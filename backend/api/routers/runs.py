@@ -9,22 +9,24 @@ from typing import Any
 from fastapi import APIRouter, HTTPException, Path, status
 from fastapi.responses import StreamingResponse
 
-from backend.api.deps import ReadDep, ServiceDep
+from backend.api.deps import AxisDep, ReadDep, ServiceDep
 from backend.api.errors import responses
 from backend.api.schemas import RunInfo
 
 router = APIRouter(tags=["runs"])
+files = APIRouter(tags=["runs"])  # a run's data, by its id (of whichever axis)
 RUN_ID = re.compile(r"^[0-9]{8}-[0-9]{6}-[0-9]{3,}$")
 
 
 @router.get("/runs", dependencies=[ReadDep], response_model=list[RunInfo], responses=responses())
-def runs(service: ServiceDep) -> list[dict[str, Any]]:
-    """Every recorded motion, oldest first: "recording" while it is, "complete", or
-    "interrupted" (the server stopped before the run ended: a crash or a kill)."""
-    return service.runs()
+def runs(service: ServiceDep, axis: AxisDep) -> list[dict[str, Any]]:
+    """Every recorded motion (of every axis, or of the axis in the path), oldest first:
+    "recording" while it is, "complete", or "interrupted" (the server stopped before the run
+    ended: a crash or a kill)."""
+    return [run for run in service.runs() if axis is None or run.get("axis") == axis]
 
 
-@router.get(
+@files.get(
     "/runs/{run_id}/telemetry.csv",
     dependencies=[ReadDep],
     response_class=StreamingResponse,

@@ -19,37 +19,56 @@ router = APIRouter(tags=["telemetry"])
 
 @router.websocket("/ws/telemetry")
 async def telemetry(websocket: WebSocket) -> None:
-    """{"samples": [{"seq", "t_s", "target_um", "position_um", "vcm_voltage_v", "pzt_voltage_v",
-    "coil_current_a", "mode", "u_eq_v", "delta_u_v"}, ...], "dropped": N} about 40 times a
-    second; seq rises by one per sample; "dropped" (when present) counts the samples this
-    client was not sent. Connect with ?ack=1 and send {"ack": seq} when you want the next
-    message, to get only fresh data at your own pace (see backend.api.hub). With a token and
-    no --public-read: the Authorization header, or ?token=..."""
+    """{"axis": "x", "samples": [{"seq", "t_s", "target_um", "position_um", "vcm_voltage_v",
+    "pzt_voltage_v", "coil_current_a", "mode", "u_eq_v", "delta_u_v"}, ...], "dropped": N}
+    about 40 times a second per axis; seq rises by one per sample of that axis; "dropped"
+    (when present) counts the samples this client was not sent. Every axis by default;
+    ?axes=x,y for some. Connect with ?ack=1 and send {"ack": seq, "axis": "x"} when you want
+    that axis's next message, to get only fresh data at your own pace (see backend.api.hub;
+    "axis" may be left out with one axis). With a token and no --public-read: the
+    Authorization header, or ?token=..."""
     app = websocket.app
     if not app.state.public_read and not ws_token_ok(websocket):
         await websocket.close(code=4401, reason="missing or wrong token")
         return
     hub: TelemetryHub = app.state.hub
+    asked = websocket.query_params.get("axes")
+    names = list(hub.rings) if not asked else [a for a in asked.split(",") if a]
+    unknown = [a for a in names if a not in hub.rings]
     await websocket.accept()
-    sub = hub.subscribe(acking=websocket.query_params.get("ack") == "1")
-    reader = asyncio.create_task(_acks(websocket, sub))
+    if unknown or not names:  # accepted first, so that the client reads the close's reason
+        await websocket.close(
+            code=4404, reason=f"no axis {unknown[0][:16]!r}" if unknown else "no axes asked"
+        )
+        return
+    acking = websocket.query_params.get("ack") == "1"
+    wake = asyncio.Event()
+    subs = {name: hub.subscribe(name, acking, wake) for name in dict.fromkeys(names)}
+    reader = asyncio.create_task(_acks(websocket, subs))
     try:
-        await _send(websocket, sub, reader)
+        await _send(websocket, list(subs.values()), wake, reader)
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
-        hub.unsubscribe(sub)
+        for sub in subs.values():
+            hub.unsubscribe(sub)
         reader.cancel()
         with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
             await reader
 
 
-async def _send(websocket: WebSocket, sub: Subscriber, reader: asyncio.Task[None]) -> None:
+async def _send(
+    websocket: WebSocket, subs: list[Subscriber], wake: asyncio.Event, reader: asyncio.Task[None]
+) -> None:
     while not reader.done():
-        if not sub.ready:
-            sub.wake.clear()
-            await sub.wake.wait()
+        sub = next((s for s in subs if s.ready), None)
+        if sub is None:
+            wake.clear()
+            await wake.wait()
             continue
+        # The axis sent longest ago goes next, so that one busy axis cannot starve another.
+        subs.remove(sub)
+        subs.append(sub)
         try:
             await asyncio.wait_for(websocket.send_text(sub.take()), BOUND_S)
         except TimeoutError:
@@ -66,16 +85,24 @@ async def _send(websocket: WebSocket, sub: Subscriber, reader: asyncio.Task[None
         sub.sent += 1
 
 
-async def _acks(websocket: WebSocket, sub: Subscriber) -> None:
-    """What the client sends: {"ack": seq}. Anything else is ignored; a frame that breaks
-    the rules closes the socket (wsinput)."""
+async def _acks(websocket: WebSocket, subs: dict[str, Subscriber]) -> None:
+    """What the client sends: {"ack": seq, "axis": name}. Without "axis" (a client written
+    for one axis) it acknowledges what is in flight on every axis it reads. Anything else is
+    ignored; a frame that breaks the rules closes the socket (wsinput)."""
     while True:
         data = await receive_json(websocket)
         if data is None:
             return
-        seq = data.get("ack") if isinstance(data, dict) else None
-        if isinstance(seq, int) and not isinstance(seq, bool):
-            sub.ack(seq)
+        if not isinstance(data, dict):
+            continue
+        seq, axis = data.get("ack"), data.get("axis")
+        if not isinstance(seq, int) or isinstance(seq, bool):
+            continue
+        if axis is None:
+            for sub in subs.values():
+                sub.ack(seq if len(subs) == 1 else sub.in_flight_seq)
+        elif isinstance(axis, str) and axis in subs:
+            subs[axis].ack(seq)
 
 
 @router.get(
@@ -92,6 +119,7 @@ def clients(request: Request) -> dict[str, Any]:
         "messages_published": hub.messages,
         "clients": [
             {
+                "axis": s.axis,
                 "sent": s.sent,
                 "dropped": s.dropped,
                 "queued": len(s.pending),
