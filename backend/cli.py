@@ -187,7 +187,7 @@ def _serve(args: argparse.Namespace) -> int:
         )
     if not 0 <= args.port <= 65535:
         raise _UsageError(f"--port must be 0..65535, got {args.port}")
-    if not 1 <= args.horizon_ms <= 200:
+    if args.horizon_ms is not None and not 1 <= args.horizon_ms <= 200:
         raise _UsageError(f"--horizon-ms must be 1..200, got {args.horizon_ms}")
     if not 0 <= args.rt_priority <= 99:
         raise _UsageError(f"--rt-priority must be 0..99 (0: do not ask), got {args.rt_priority}")
@@ -397,8 +397,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--horizon-ms",
         type=int,
-        default=50,
-        help="a board on its own clock gets this many ms of commands ahead (default 50)",
+        help="a board on its own clock gets this many ms of commands ahead (default: 100 over "
+        "TCP, 50 over a serial line)",
     )
     serve.add_argument(
         "--rt-priority",

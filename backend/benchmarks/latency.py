@@ -17,11 +17,12 @@ from typing import Any
 import numpy as np
 
 from backend.hardware import rtsched
+from backend.hardware.device import SERIAL_HORIZON_TICKS
 from backend.hardware.stage import MAX_HORIZON_TICKS, TICK_S
 
 HORIZON_MARGIN = 2.0  # the horizon covers twice the worst lateness seen
 MIN_HORIZON_MS = 20
-DEFAULT_HORIZON_MS = 50
+DEFAULT_HORIZON_MS = SERIAL_HORIZON_TICKS  # the shorter of the links' defaults (1 ms ticks)
 
 
 def _measure(seconds: float, realtime: bool, out: Any) -> None:

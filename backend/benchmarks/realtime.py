@@ -7,9 +7,9 @@ move every 1.5 s to a seeded random target; each move's settle time and final er
 the console's own move records. The same moves then run with the emulator in lockstep (the
 board waiting for the console: what the tests and the simulated-time benchmarks do), and the
 two are printed side by side with the host's late-tick distribution and how often and how deep
-the board played its horizon of planned commands. Last, the console's loop process is frozen
-(SIGSTOP) for longer than the horizon in the middle of a move: the board must zero its drives
-within the horizon plus one tick, and the console must name the cause.
+the board played its horizon of planned commands. Last, the whole console (loop process and
+server) is frozen (SIGSTOP) for longer than the horizon in the middle of a move: the board must
+zero its drives within the horizon plus one tick, and the console must name the cause.
 """
 
 from __future__ import annotations
@@ -164,9 +164,11 @@ def _figures(records: list[dict[str, Any]], faults: list[str]) -> dict[str, Any]
     }
 
 
-def _stall(http: httpx.Client, emulator: Emulator, freeze_s: float) -> dict[str, Any]:
-    """Freeze the loop process mid-move for longer than the horizon; what the board did. A
-    stall that could not be set up (the stage would not reset or move) is reported as such."""
+def _stall(http: httpx.Client, emulator: Emulator, server_pid: int) -> dict[str, Any]:
+    """Freeze the whole console (its loop process and the server, whose watchdog would
+    otherwise replace the loop within 50 ms) mid-move for longer than the horizon; what the
+    board did. A stall that could not be set up (the stage would not reset or move) is
+    reported as such."""
     before = http.get("/state").json()
     reset = http.post("/reset")
     r = http.post("/move", json={"target_um": 50.0})
@@ -174,11 +176,16 @@ def _stall(http: httpx.Client, emulator: Emulator, freeze_s: float) -> dict[str,
     second = http.post("/move", json={"target_um": 450.0})
     time.sleep(0.05)  # in the rough move, driving
     frozen_in = http.get("/state").json()["mode"]
-    pid = int(http.get("/diagnostics").json()["loop_pid"])
+    diag = http.get("/diagnostics").json()
+    pid = int(diag["loop_pid"])
+    horizon_ms = int(diag["horizon_ticks"])
+    freeze_s = (horizon_ms + 50) * 1e-3  # longer than the horizon
     os.kill(pid, signal.SIGSTOP)
+    os.kill(server_pid, signal.SIGSTOP)
     time.sleep(freeze_s)
-    with contextlib.suppress(ProcessLookupError):  # the console's watchdog killed it: hung
-        os.kill(pid, signal.SIGCONT)
+    with contextlib.suppress(ProcessLookupError):
+        os.kill(pid, signal.SIGCONT)  # the loop first: it finds the board's latched fault
+    os.kill(server_pid, signal.SIGCONT)
     setup = {
         "mode_before": before["mode"],
         "fault_before": before["fault"],
@@ -205,6 +212,7 @@ def _stall(http: httpx.Client, emulator: Emulator, freeze_s: float) -> dict[str,
     return {
         "frozen_ms": freeze_s * 1e3,
         "zeroed_after_ms": int(match.group(2)),
+        "horizon_ms": horizon_ms,
         "fault": state["fault"],
         **setup,
     }
@@ -286,7 +294,7 @@ def _run(
             result["ws_clients"] = clients
             result["ws_samples_lost"] = sum(r.get("lost", 0) for r in readers)
             if stall:
-                result["stall"] = _stall(http, emulators[first], 0.1)
+                result["stall"] = _stall(http, emulators[first], console.pid)
         return result
     finally:
         stop.set()
@@ -370,7 +378,7 @@ def format_table(r: dict[str, Any]) -> str:
         lines.append(f"  stall: NOT SHOWN: {st['error']}; set-up: {st}")
     elif st:
         lines.append(
-            f"  stall: loop process frozen {st['frozen_ms']:.0f} ms mid-move: the board zeroed "
+            f"  stall: console frozen {st['frozen_ms']:.0f} ms mid-move: the board zeroed "
             f"its drives {st['zeroed_after_ms']} ms after the last plan came "
             "[issue: within the horizon + 1 tick]"
         )

@@ -30,7 +30,11 @@ from backend.hardware.protocol import MsgType
 from backend.hardware.stage import KEEPALIVE_S, TICK_S, DrivePlan, Stage, StageFault
 
 RTT_HISTORY = 1 << 17
-DEFAULT_HORIZON_TICKS = 50  # 50 ms of planned commands: beyond the worst host lateness seen
+# Ticks of planned commands a realtime board gets, by link. Over TCP, 100 ms: beyond the longest
+# pauses seen on a busy 2-core virtual machine (an exchange that brought 64 readings in a
+# 10-minute bench). A serial line at 4 Mbaud carries about 80 commands a tick: 50 there.
+TCP_HORIZON_TICKS = 100
+SERIAL_HORIZON_TICKS = 50
 LINK_PATIENCE_S = 0.2  # a realtime board's link is lost after this long without a reply
 # A realtime tick moves about 330 bytes (READINGS and EXCHANGE with their replies): 4 Mbaud
 # carries it in 0.8 ms. A USB CDC line (or the emulator's pty) ignores the figure.
@@ -52,6 +56,7 @@ class Transport(ABC):
     """A byte stream to the board."""
 
     url: str
+    default_horizon_ticks = TCP_HORIZON_TICKS  # what the link carries every tick
 
     @abstractmethod
     def open(self) -> None: ...
@@ -113,6 +118,8 @@ class TcpTransport(Transport):
 
 class SerialTransport(Transport):
     """A serial line via pyserial: a device path such as /dev/ttyUSB0 or /dev/pts/3."""
+
+    default_horizon_ticks = SERIAL_HORIZON_TICKS
 
     def __init__(self, path: str, baudrate: int = 0) -> None:
         baudrate = baudrate or DEFAULT_BAUD
@@ -209,9 +216,11 @@ class DeviceStage(Stage):
         reply_timeout_s: float = 0.1,
         tries: int = 3,
         backoff_s: tuple[float, float] = (0.05, 2.0),
-        horizon_ticks: int = DEFAULT_HORIZON_TICKS,
+        horizon_ticks: int | None = None,
     ) -> None:
         super().__init__(batch=pr.MAX_READINGS)
+        if horizon_ticks is None:  # the link's own default
+            horizon_ticks = transport.default_horizon_ticks
         if not 1 <= horizon_ticks <= pr.MAX_PLAN:
             raise ValueError(f"horizon_ticks must be 1..{pr.MAX_PLAN}, got {horizon_ticks}")
         self.transport = transport

@@ -120,6 +120,7 @@ class Board:
         self.horizon_trip: tuple[int, int, int] | None = None  # tick, last plan's tick, its end
         self._plan_start = 0
         self._plan_count = 0
+        self._plan_driving = False
         self._plan_v = np.zeros(pr.MAX_PLAN)
         self._pulse: tuple[int, int, float, float] | None = None  # id, tick, amplitude, width
         self.last_pulse_id = 0
@@ -223,9 +224,10 @@ class Board:
                 vcm = float(self._plan_v[index])
                 depth = min(index, pr.DEPTH_NONE - 1)
             elif index >= self._plan_count:
-                # The plan ran out. Driving, that is a lost console: zero and latch; a plan of
-                # zeros (a console at rest) simply ends.
-                if self._plan_v[self._plan_count - 1] != 0.0 or self._pulse is not None:
+                # The plan ran out. Driving (any command of it not zero, or a pulse pending),
+                # that is a lost console: zero and latch; a plan of zeros (a console at rest)
+                # simply ends.
+                if self._plan_driving or self._pulse is not None:
                     self.latched |= StageFault.HORIZON
                     self.counters.horizon_trips += 1
                     end = self._plan_start + self._plan_count
@@ -391,6 +393,7 @@ class Board:
         self._plan_count = plan.length
         self._plan_tick = self.tick
         np.divide(plan.vcm_counts, pr.VCM_COUNTS_PER_V, out=self._plan_v[: plan.length])
+        self._plan_driving = bool(np.any(plan.vcm_counts[: plan.length]))
         if plan.pulse_id > self.last_pulse_id and plan.pulse_amplitude_v > 0.0:
             if not self.params.pzt_edge_s <= plan.pulse_width_s <= 1.0:
                 raise ValueError(f"pulse width {plan.pulse_width_s:g} s out of range")

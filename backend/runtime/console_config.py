@@ -29,14 +29,17 @@ from backend.runtime.worker import StageSpec
 
 AXIS_NAME = re.compile(r"[a-z][a-z0-9_]{0,15}")
 MAX_AXES = 8
-DEFAULT_HORIZON_MS = 50
 
 # key: (type, unit or meaning shown in errors)
 AXIS_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
     "stage": (str, '"sim", "tcp://HOST:PORT" or "serial:///dev/X"'),
     "plant": (str, "a plant parameter file (TOML)"),
     "seed": (int, "the simulated sensor's noise seed"),
-    "horizon_ms": (int, "ms of commands a board on its own clock gets ahead, 1..200"),
+    "horizon_ms": (
+        int,
+        "ms of commands a board on its own clock gets ahead, 1..200 (default: 100 over TCP, "
+        "50 over a serial line)",
+    ),
     "soft_min_um": ((int, float), "um"),
     "soft_max_um": ((int, float), "um"),
     "tolerance_nm": ((int, float), "nm, 1..10000"),
@@ -66,7 +69,7 @@ class AxisSpec:
         stage_url: str = "sim",
         plant_path: str | Path | None = None,
         seed: int = 0,
-        horizon_ms: int = DEFAULT_HORIZON_MS,
+        horizon_ms: int | None = None,
         settings: dict[str, Any] | None = None,
         where: str = "",
     ) -> AxisSpec:
@@ -78,7 +81,7 @@ class AxisSpec:
 
         if stage_url != "sim":
             check_stage_url(stage_url, key("stage"))
-        if not 1 <= horizon_ms <= 200:
+        if horizon_ms is not None and not 1 <= horizon_ms <= 200:
             raise ConfigError(f"{key('horizon_ms')} must be 1..200, got {horizon_ms}")
         try:
             params = load_plant(None if plant_path is None else str(plant_path))
@@ -155,7 +158,7 @@ def _endpoint(url: str) -> str | None:
     return None
 
 
-def load_console_config(path: str | Path, horizon_ms: int = DEFAULT_HORIZON_MS) -> list[AxisSpec]:
+def load_console_config(path: str | Path, horizon_ms: int | None = None) -> list[AxisSpec]:
     """The axes of a console.toml, in the order the file gives them."""
     path = Path(path)
     try:

@@ -52,7 +52,7 @@ class StageSpec:
     seed: int = 0
     initial_position_m: float = 0.0
     start_time_s: float = 0.0
-    horizon_ticks: int = 50
+    horizon_ticks: int | None = None  # a board on its own clock: None, the link's default
 
     @property
     def simulated(self) -> bool:

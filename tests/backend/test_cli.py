@@ -133,5 +133,5 @@ def test_bench_realtime_moves_a_board_on_its_own_clock_and_shows_the_stall() -> 
     assert result["lockstep"]["settled_share"] == 1.0, result["lockstep"]
     stall = rt["stall"]
     assert "error" not in stall, stall
-    assert stall["zeroed_after_ms"] <= 51, stall
-    assert "played the last command of its plan" in stall["fault"], stall
+    assert stall["zeroed_after_ms"] <= stall["horizon_ms"] + 1, stall
+    assert "command horizon ran out" in stall["fault"], stall

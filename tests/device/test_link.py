@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from backend.hardware import protocol as pr
-from backend.hardware.device import DeviceError, DeviceStage, transport_for
+from backend.hardware.device import TCP_HORIZON_TICKS, DeviceError, DeviceStage, transport_for
 from backend.hardware.stage import DrivePlan, StageFault
 from tests.device.conftest import Emulator, drive
 
@@ -219,7 +219,7 @@ def test_a_realtime_board_keeps_its_own_clock_and_sends_every_reading_it_took(
     emulator = start_emulator("--realtime")
     stage = DeviceStage(transport_for(emulator.tcp_url))
     try:
-        assert stage.realtime and stage.horizon_ticks == 50
+        assert stage.realtime and stage.horizon_ticks == TCP_HORIZON_TICKS  # the TCP default
         plan = DrivePlan()
         stage.send(plan)
         stage.advance()
