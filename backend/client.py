@@ -312,6 +312,21 @@ class _Calls:
     """The API's calls as steps; ConsoleClient and AsyncConsoleClient carry them out."""
 
     _session: _Session
+    _http_class: type[httpx.Client] | type[httpx.AsyncClient]
+
+    def __init__(
+        self,
+        base_url: str,
+        token: str | None = None,
+        *,
+        client_id: str = DEFAULT_CLIENT_ID,
+        timeout_s: float = 10.0,
+        release_on_close: bool = True,
+    ) -> None:
+        self._session = _Session(base_url, token, client_id)
+        self.release_on_close = release_on_close
+        self._http = self._http_class(base_url=self._session.api_url, timeout=timeout_s)
+
     _axis: str | None = None  # an axis view (axis()): its routes are under /axes/{name}
     _view = False
 
@@ -549,18 +564,8 @@ class ConsoleClient(_Calls):
         this client holds it, so that the next script or the page can take control.
     """
 
-    def __init__(
-        self,
-        base_url: str,
-        token: str | None = None,
-        *,
-        client_id: str = DEFAULT_CLIENT_ID,
-        timeout_s: float = 10.0,
-        release_on_close: bool = True,
-    ) -> None:
-        self._session = _Session(base_url, token, client_id)
-        self.release_on_close = release_on_close
-        self._http = httpx.Client(base_url=self._session.api_url, timeout=timeout_s)
+    _http: httpx.Client
+    _http_class = httpx.Client
 
     def __enter__(self) -> Self:
         return self
@@ -629,18 +634,8 @@ class ConsoleClient(_Calls):
 class AsyncConsoleClient(_Calls):
     """The asyncio twin of ConsoleClient: the same calls, awaited."""
 
-    def __init__(
-        self,
-        base_url: str,
-        token: str | None = None,
-        *,
-        client_id: str = DEFAULT_CLIENT_ID,
-        timeout_s: float = 10.0,
-        release_on_close: bool = True,
-    ) -> None:
-        self._session = _Session(base_url, token, client_id)
-        self.release_on_close = release_on_close
-        self._http = httpx.AsyncClient(base_url=self._session.api_url, timeout=timeout_s)
+    _http: httpx.AsyncClient
+    _http_class = httpx.AsyncClient
 
     async def __aenter__(self) -> Self:
         return self

@@ -7,6 +7,7 @@ once it listens; `stop()` sends SIGTERM and waits, and kills only a process that
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -16,8 +17,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, TypeVar
 
 REPO = Path(__file__).resolve().parents[2]
 ADDRESS = re.compile(r"^piezo-console: console at http://127\.0\.0\.1:(\d+)/")
@@ -110,10 +112,10 @@ class Process:
         self._close_streams()
         return self.proc.returncode
 
-    def terminate(self, timeout_s: float = STOP_TIMEOUT_S) -> int:
-        """SIGTERM and wait; SIGKILL only if it hangs. Returns the exit status."""
+    def terminate(self, timeout_s: float = STOP_TIMEOUT_S, sig: int = signal.SIGTERM) -> int:
+        """SIGTERM (or sig) and wait; SIGKILL only if it hangs. Returns the exit status."""
         if self.running:
-            self.proc.send_signal(signal.SIGTERM)
+            self.proc.send_signal(sig)
             try:
                 self.proc.wait(timeout_s)
             except subprocess.TimeoutExpired:
@@ -150,6 +152,26 @@ def take_lease(http: Any, prefix: str = "") -> str:
     token: str = response.json()["lease_token"]
     http.headers[LEASE_HEADER] = token
     return token
+
+
+P = TypeVar("P", bound=Process)
+
+
+@contextlib.contextmanager
+def stopping(make: Callable[..., P]) -> Iterator[Callable[..., P]]:
+    """A starter of processes (make's arguments) that stops every one it started at the end."""
+    started: list[P] = []
+
+    def start(*args: Any, **kwargs: Any) -> P:
+        process = make(*args, **kwargs)
+        started.append(process)
+        return process
+
+    try:
+        yield start
+    finally:
+        for process in started:
+            process.terminate()
 
 
 def cli(*args: str) -> list[str]:
@@ -218,12 +240,5 @@ class Emulator(Process):
 
     def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 10.0) -> str:  # type: ignore[override]
         """End it with sig (SIGKILL if it hangs); returns everything it printed."""
-        if self.running:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout_s)
-            except subprocess.TimeoutExpired:
-                self.kill()
-        self.proc.wait()
-        self._close_streams()
+        self.terminate(timeout_s, sig)
         return "".join(self.stdout)

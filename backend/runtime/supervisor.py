@@ -16,10 +16,12 @@ from backend.runtime.commands import ServoConfig
 STUCK_TRAVEL_M = 5e-6  # a following-error fault after less travel than this: the table is stuck
 # A board on its own clock plays predictions while the console is late. Now and then that is
 # what the horizon is for; most of the time it means the host or the link cannot keep up, and
-# the loop is closed too late to be stable. Judged over STALE_WINDOW_S.
+# the loop is closed too late to be stable. Judged over STALE_WINDOW_S (an exponential
+# average): long enough that one pause of the host as long as the horizon (about 0.2 of it)
+# passes, short enough that a board whose every reply comes 10 ms late faults within 0.3 s.
 STALE_DEPTH_TICKS = 3
 STALE_SHARE = 0.35
-STALE_WINDOW_S = 0.2
+STALE_WINDOW_S = 0.5
 # An exchange that brings several readings means the console was late; now and then is what the
 # horizon is for (a host's hiccup of tens of milliseconds, caught up over a few exchanges). A
 # console that stays behind at every exchange for twice the default horizon cannot keep up.

@@ -14,7 +14,7 @@ from typing import Any
 import httpx
 import pytest
 
-from backend.benchmarks.harness import Console
+from backend.benchmarks.harness import Console, stopping
 
 CLIENT_ID = "operator"
 REST_MODES = ("idle", "holding")
@@ -120,16 +120,8 @@ def bring_to_rest(client: httpx.Client) -> dict[str, Any]:
 @pytest.fixture
 def start_server() -> Iterator[Callable[..., Server]]:
     """Start servers on a given data dir (fresh state); all are stopped at teardown."""
-    started: list[Server] = []
-
-    def start(data_dir: Path, *extra: str) -> Server:
-        server = Server(data_dir, *extra)
-        started.append(server)
-        return server
-
-    yield start
-    for server in started:
-        server.terminate()
+    with stopping(Server) as start:
+        yield start
 
 
 @pytest.fixture

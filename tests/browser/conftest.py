@@ -11,6 +11,7 @@ Screenshots of the states the tests reach go to artifacts/screenshots/ (gitignor
 
 from __future__ import annotations
 
+import itertools
 import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -20,7 +21,7 @@ import pytest
 from playwright.sync_api import Browser, ConsoleMessage, Error, Page, Playwright, sync_playwright
 
 from backend.benchmarks.console import CHROMIUM, CHROMIUM_ARGS
-from backend.benchmarks.harness import REPO, ProcessExited
+from backend.benchmarks.harness import REPO, ProcessExited, stopping
 from backend.benchmarks.harness import Console as HarnessConsole
 
 SCREENSHOTS = REPO / "artifacts" / "screenshots"
@@ -40,16 +41,13 @@ ServerExitedError = ProcessExited  # the server ended before it listened (e.g. p
 @pytest.fixture
 def start_server(tmp_path: Path) -> Iterator[Callable[..., Server]]:
     """Start servers (fresh data dirs under tmp_path); every one is SIGTERMed at teardown."""
-    started: list[Server] = []
+    numbers = itertools.count()
 
-    def start(port: int = 0, viser: bool = False) -> Server:
-        server = Server(tmp_path / f"data-{len(started)}", port, viser)
-        started.append(server)
-        return server
+    def make(port: int = 0, viser: bool = False) -> Server:
+        return Server(tmp_path / f"data-{next(numbers)}", port, viser)
 
-    yield start
-    for server in started:
-        server.terminate()
+    with stopping(make) as start:
+        yield start
 
 
 @pytest.fixture

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from backend.benchmarks.harness import Emulator
+from backend.benchmarks.harness import Emulator, stopping
 from backend.hardware.stage import DrivePlan, Stage, StageReading
 from backend.records import Mode
 from backend.runtime.axis import Axis, MoveRecord
@@ -22,16 +22,8 @@ from tests.api.conftest import start_server  # noqa: F401 - the console server f
 
 @pytest.fixture
 def start_emulator() -> Iterator[Callable[..., Emulator]]:
-    started: list[Emulator] = []
-
-    def start(*args: str, port: int = 0) -> Emulator:
-        emulator = Emulator(*args, port=port)
-        started.append(emulator)
-        return emulator
-
-    yield start
-    for emulator in started:
-        emulator.stop()
+    with stopping(Emulator) as start:
+        yield start
 
 
 @pytest.fixture(params=["tcp", "serial"])

@@ -3,6 +3,8 @@ console that stays behind is one."""
 
 from __future__ import annotations
 
+from backend.hardware.stage import StageReading
+from backend.runtime.commands import ServoConfig
 from backend.runtime.supervisor import LATE_FOR_TICKS, Supervisor
 
 
@@ -22,3 +24,24 @@ def test_a_console_that_stays_behind_at_every_exchange_faults_naming_it() -> Non
     # At rest (nothing driven) the same lateness is no fault: the board holds zero drives.
     idle = Supervisor(1e-3, 0.1)
     assert all(idle.check_batch(8, active=False) is None for _ in range(50))
+
+
+def _readings(depths: list[int]) -> list[StageReading]:
+    return [
+        StageReading(time_s=k * 1e-3, position_m=100e-6, plan_depth=d) for k, d in enumerate(depths)
+    ]
+
+
+def test_one_pause_as_long_as_the_horizon_is_no_fault_but_late_replies_are() -> None:
+    config = ServoConfig.for_sensor(-10e-6, 490e-6)
+    # The board played 100 ticks of predictions (a 100 ms pause of the host), then the console
+    # is on time again: no fault, though it is more than STALE_SHARE of a 0.2 s window.
+    paused = Supervisor(1e-3, 0.2)
+    depths = [0] * 300 + list(range(100)) + [0] * 300
+    assert all(paused.check_reading(r, config, active=True) is None for r in _readings(depths))
+    # Every reply 10 ms late: the board always plays predictions 10 ticks old.
+    late = Supervisor(1e-3, 0.2)
+    problems = [late.check_reading(r, config, active=True) for r in _readings([10] * 400)]
+    first = next(k for k, p in enumerate(problems) if p is not None)
+    assert 100 < first < 300, first  # within 0.3 s
+    assert "commands reach the board too late" in str(problems[first])
