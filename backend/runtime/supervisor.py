@@ -17,16 +17,16 @@ STUCK_TRAVEL_M = 5e-6  # a following-error fault after less travel than this: th
 # A board on its own clock plays predictions while the console is late. Now and then that is
 # what the horizon is for; most of the time it means the host or the link cannot keep up, and
 # the loop is closed too late to be stable. Judged over STALE_WINDOW_S (an exponential
-# average): long enough that one pause of the host as long as the horizon (about 0.2 of it)
-# passes, short enough that a board whose every reply comes 10 ms late faults within 0.3 s.
+# average). A longer window (0.5 s) let one pause as long as the horizon pass, but in a
+# 10-minute bench on a busy 2-core VM a table then ran out of the sensor's range once: the
+# console faults early instead.
 STALE_DEPTH_TICKS = 3
 STALE_SHARE = 0.35
-STALE_WINDOW_S = 0.5
+STALE_WINDOW_S = 0.2
 # An exchange that brings several readings means the console was late; now and then is what the
-# horizon is for (a host's hiccup of tens of milliseconds, caught up over a few exchanges). A
-# console that stays behind at every exchange for twice the default horizon cannot keep up.
+# horizon is for, several exchanges in a row mean it cannot keep up at all.
 LATE_BATCH = 5
-LATE_FOR_TICKS = 100
+LATE_STREAK = 3
 
 
 class Supervisor:
@@ -61,14 +61,13 @@ class Supervisor:
         return self._late_streak
 
     def check_batch(self, readings: int, active: bool) -> str | None:
-        """The number of readings the last exchange brought (1: on time). The streak is the
-        ticks of readings brought by exchanges in a row that each brought over LATE_BATCH."""
-        self._late_streak = self._late_streak + readings if readings > LATE_BATCH else 0
-        if active and self._late_streak >= LATE_FOR_TICKS:
+        """The number of readings the last exchange brought (1: on time)."""
+        self._late_streak = self._late_streak + 1 if readings > LATE_BATCH else 0
+        if active and self._late_streak >= LATE_STREAK:
             return (
-                "the console keeps falling behind the board: every exchange for the last "
-                f"{self._late_streak} ticks brought more than {LATE_BATCH} ticks of readings "
-                "(the host or the link is too slow for a board on its own clock)"
+                f"the console keeps falling behind the board: {LATE_STREAK} exchanges in a row "
+                f"each brought more than {LATE_BATCH} ticks of readings (the host or the link "
+                "is too slow for a board on its own clock)"
             )
         return None
 
