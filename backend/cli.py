@@ -397,8 +397,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--horizon-ms",
         type=int,
-        help="a board on its own clock gets this many ms of commands ahead (default: 100 over "
-        "TCP, 50 over a serial line)",
+        help="a board on its own clock gets this many ms of commands ahead (default 50)",
     )
     serve.add_argument(
         "--rt-priority",

@@ -30,10 +30,11 @@ from backend.hardware.protocol import MsgType
 from backend.hardware.stage import KEEPALIVE_S, TICK_S, DrivePlan, Stage, StageFault
 
 RTT_HISTORY = 1 << 17
-# Ticks of planned commands a realtime board gets, by link. Over TCP, 100 ms: beyond the longest
-# pauses seen on a busy 2-core virtual machine (an exchange that brought 64 readings in a
-# 10-minute bench). A serial line at 4 Mbaud carries about 80 commands a tick: 50 there.
-TCP_HORIZON_TICKS = 100
+# Ticks of planned commands a realtime board gets, by link: 50 ms (a serial line at 4 Mbaud
+# carries about 80 commands a tick). 100 ms over TCP covered the longest pauses of a busy VM,
+# but the compose demo and the late-host test then faulted on stale plays (its resends wait a
+# quarter of the horizon): kept at 50 until that is understood; --horizon-ms sets it.
+TCP_HORIZON_TICKS = 50
 SERIAL_HORIZON_TICKS = 50
 LINK_PATIENCE_S = 0.2  # a realtime board's link is lost after this long without a reply
 # A realtime tick moves about 330 bytes (READINGS and EXCHANGE with their replies): 4 Mbaud

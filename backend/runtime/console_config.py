@@ -37,8 +37,7 @@ AXIS_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
     "seed": (int, "the simulated sensor's noise seed"),
     "horizon_ms": (
         int,
-        "ms of commands a board on its own clock gets ahead, 1..200 (default: 100 over TCP, "
-        "50 over a serial line)",
+        "ms of commands a board on its own clock gets ahead, 1..200 (default 50)",
     ),
     "soft_min_um": ((int, float), "um"),
     "soft_max_um": ((int, float), "um"),

@@ -134,4 +134,4 @@ def test_bench_realtime_moves_a_board_on_its_own_clock_and_shows_the_stall() -> 
     stall = rt["stall"]
     assert "error" not in stall, stall
     assert stall["zeroed_after_ms"] <= stall["horizon_ms"] + 1, stall
-    assert "command horizon ran out" in stall["fault"], stall
+    assert "played the last of its" in stall["fault"], stall  # the board's horizon, named
