@@ -235,6 +235,7 @@ class _Clock:
         self.errors = 0
         self.pid = os.getpid()
         self.timed: list[cmd.Move] = []  # coordinated moves waiting for their tick
+        self.timed_due = math.inf  # the earliest start among them (inf: none)
 
     def run(self, sched: rtsched.Realtime) -> None:
         stage, servo, shared = self.stage, self.servo, self.shared
@@ -273,7 +274,7 @@ class _Clock:
                 self.overruns += 1
             if not self._inbox():
                 break
-            if self.timed:
+            if due + to_mono >= self.timed_due:  # nothing to look at until the first is due
                 self._release(due + to_mono)
             try:
                 stage.refresh()
@@ -330,6 +331,7 @@ class _Clock:
                     return False
                 if isinstance(c, cmd.Move) and c.start_mono > 0.0:
                     self.timed.append(c)
+                    self.timed_due = min(self.timed_due, c.start_mono)
                     continue
                 if isinstance(c, (cmd.Stop, cmd.Estop)) and self.timed:
                     self._drop_timed("stop" if isinstance(c, cmd.Stop) else "e-stop")
@@ -353,6 +355,7 @@ class _Clock:
                 )
             )
         self.timed = []
+        self.timed_due = math.inf
 
     def _release(self, due_mono: float) -> None:
         """The timed moves whose tick this is, to the servo; the newest per axis wins, as
@@ -361,6 +364,7 @@ class _Clock:
         if not ready:
             return
         self.timed = [m for m in self.timed if m.start_mono > due_mono]
+        self.timed_due = min((m.start_mono for m in self.timed), default=math.inf)
         for move in ready:
             self.servo.command(move)
             self.outbox.put(cmd.MoveReleased(move.move_id, due_mono))
