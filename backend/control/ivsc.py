@@ -31,6 +31,7 @@ class Ivsc:
         "_u_max",
         "_v_moving",
         "delta_u",
+        "halting",
         "move_sign",
         "sigma",
         "u",
@@ -63,16 +64,26 @@ class Ivsc:
         # L/R lag (forcing), so the current reaches breakaway in milliseconds, not 3 L/R.
         self._forcing = CoilForcing(model.coil_time_constant_s, forcing_time_constant_s, dt_s)
         self.move_sign = 1.0
+        self.halting = False  # a stop: see update
         self.z = 0.0
         self.sigma = 0.0
         self.u = 0.0
         self.u_eq = 0.0
         self.delta_u = 0.0
 
-    def start(self, e1: float, e2: float, e3: float, move_sign: float, current_a: float) -> None:
+    def start(
+        self,
+        e1: float,
+        e2: float,
+        e3: float,
+        move_sign: float,
+        current_a: float,
+        halting: bool = False,
+    ) -> None:
         """Set the integral so the state starts on the surface: no reaching phase, no kick."""
         self.z = (self._c1 * e1 + self._c2 * e2 + e3) / self._ki
         self.move_sign = move_sign
+        self.halting = halting
         self._forcing.reset(current_a * self._model.resistance_ohm)
 
     def resync(self, current_a: float) -> None:
@@ -104,7 +115,10 @@ class Ivsc:
             # flip the feedforward at every small oscillation of a stick-slip table.
             direction = 1.0 if r_v > 0.0 else -1.0
         elif abs(x2) > self._v_moving:
-            direction = 1.0 if x2 > 0.0 else -1.0
+            # A halt lets friction brake the table toward its rest: cancelling it kept a table
+            # stopped in mid-slip sliding (the push, sped up by the coil forcing, took the drive
+            # to 10 V). A move's end keeps it, or the table creeps into its target.
+            direction = 0.0 if self.halting else (1.0 if x2 > 0.0 else -1.0)
         elif error != 0.0 and abs(error) > 1e-6:
             direction = 1.0 if error > 0.0 else -1.0
         else:

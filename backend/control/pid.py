@@ -90,7 +90,9 @@ class PidController:
         self.mode = Mode.IDLE
         self.vcm_voltage_v = 0.0
 
-    def set_target(self, target_m: float, position_m: float, current_a: float) -> None:
+    def set_target(
+        self, target_m: float, position_m: float, current_a: float, halt: bool = False
+    ) -> None:
         self.target_m = target_m
         d = target_m - position_m
         duration = QuinticProfile.duration(d, 8e-3, 0.5, 0.02)

@@ -153,8 +153,12 @@ class RoughMove:
         current_a: float,
         static_friction_n: float,
         jog_velocity_m_s: float = 0.0,
+        halt: bool = False,
     ) -> None:
-        """A move to target_m, or with jog_velocity_m_s != 0 a jog at that velocity."""
+        """A move to target_m, or with jog_velocity_m_s != 0 a jog at that velocity. A halt
+        (a stop, to where the table can come to rest) tracks at once, never breaking away: a
+        stop that lands as a slip begins, the velocity still under the breakaway speed, had the
+        breakaway thrust push the table on toward a target it was already at (7 um past it)."""
         self._jog_v = jog_velocity_m_s
         if jog_velocity_m_s != 0.0:
             target_m = position_m + (1.0 if jog_velocity_m_s > 0.0 else -1.0)
@@ -163,13 +167,15 @@ class RoughMove:
         self._dir = 1.0 if target_m >= position_m else -1.0
         self._forcing.reset(current_a * self._model.resistance_ohm)
         self._static_n = static_friction_n
-        if self._dir * velocity_m_s > self._tune.breakaway_speed_m_s:
-            self._track(position_m, velocity_m_s, current_a)
+        if halt or self._dir * velocity_m_s > self._tune.breakaway_speed_m_s:
+            self._track(position_m, velocity_m_s, current_a, halt)
         else:
             self._phase = BREAKAWAY
             self._force_n = self._tune.breakaway_margin * static_friction_n
 
-    def _track(self, position_m: float, velocity_m_s: float, current_a: float) -> None:
+    def _track(
+        self, position_m: float, velocity_m_s: float, current_a: float, halt: bool = False
+    ) -> None:
         tune = self._tune
         if self._jog_v != 0.0:
             v0 = velocity_m_s if velocity_m_s * self._jog_v > 0.0 else 0.0
@@ -186,7 +192,7 @@ class RoughMove:
             self._quintic.plan(position_m, v0, self._target_m, duration)
             self._profile = self._quintic
         self._t = 0.0
-        self._ivsc.start(0.0, 0.0, 0.0, self._dir, current_a)
+        self._ivsc.start(0.0, 0.0, 0.0, self._dir, current_a, halt)
         self._phase = TRACKING
 
     def resync(self, current_a: float) -> None:
@@ -273,7 +279,7 @@ class RoughMove:
             self._break_away_again(position_m, current_a)
             return self.update(position_m, velocity_m_s, acceleration_m_s2, current_a)
         if replannable and abs(lag) > REPLAN_LAG_M:
-            self._track(position_m, velocity_m_s, current_a)
+            self._track(position_m, velocity_m_s, current_a, self._ivsc.halting)
             prof = self._profile
             prof.sample(self._t)
         self._t += self._dt

@@ -173,9 +173,12 @@ class SwitchingController:
         v = max(d * self._observer.velocity, 0.0)
         return position_m + d * v * v / (2.0 * HALT_DECEL_M_S2)
 
-    def set_target(self, target_m: float, position_m: float, current_a: float) -> None:
+    def set_target(
+        self, target_m: float, position_m: float, current_a: float, halt: bool = False
+    ) -> None:
         """A new target: rough if far or moving, else straight to precision. Near a sensor end,
-        approached from inside, through a waypoint and precision steps (see END_GUARD_M)."""
+        approached from inside, through a waypoint and precision steps (see END_GUARD_M). A
+        halt (a stop to its halt_point) brakes and never breaks away (see RoughMove.start)."""
         self._jogging = False
         self._final_m = math.nan
         m = self._model
@@ -198,7 +201,7 @@ class SwitchingController:
         ):
             self._enter_precision(position_m, current_a)
         else:
-            self._enter_rough(position_m, current_a)
+            self._enter_rough(position_m, current_a, halt)
 
     def _stage_step_m(self) -> float:
         return STAGE_FRACTION * self._tune.switch_error_m
@@ -212,10 +215,11 @@ class SwitchingController:
             return final
         return from_m + (step if final > from_m else -step)
 
-    def _enter_rough(self, position_m: float, current_a: float) -> None:
+    def _enter_rough(self, position_m: float, current_a: float, halt: bool = False) -> None:
         m = self._model
         static = m.static_friction_n * self._friction_n / m.coulomb_friction_n
-        self._rough.start(self.target_m, position_m, self._observer.velocity, current_a, static)
+        v = self._observer.velocity
+        self._rough.start(self.target_m, position_m, v, current_a, static, halt=halt)
         self.mode = ROUGH
 
     def _enter_precision(self, position_m: float, current_a: float) -> None:

@@ -319,7 +319,7 @@ class Servo:
         point = min(max(ctrl.halt_point(self.position_m), cfg.soft_min_m), cfg.soft_max_m)
         if self.mode == Mode.IDLE:
             ctrl.reset(self.position_m)
-        ctrl.set_target(point, self.position_m, self.current_a)
+        ctrl.set_target(point, self.position_m, self.current_a, halt=True)
         self.target_m = point
         self.mode = Mode.STOPPING
         self._drives_live = True

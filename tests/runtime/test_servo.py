@@ -161,3 +161,27 @@ def test_a_long_move_right_after_a_short_one_stays_within_reach_of_its_reference
     _, cols = run.ring.read(first, run.ring.next_seq - first)
     assert cols["true_position_um"].max() < 470.0
     assert abs(run.servo.position_m - 450e-6) <= 10e-9 * (1 + 1e-6)
+
+
+@pytest.mark.parametrize(("seed", "jog_ms"), [(15, 514), (0, 437), (28, 572), (31, 534)])
+def test_a_stop_in_a_slow_jogs_stick_slip_halts_the_table_where_it_is(
+    seed: int, jog_ms: int
+) -> None:
+    """A 10 um/s jog stick-slips; a stop that lands as a slip begins must not push the slip on.
+    (It did: the stop's breakaway thrust and then the friction feedforward of the tracking law
+    carried the table 7.4 um on, with seed 15, before it came back; the page's Escape test saw
+    3.5 to 3.9 um.)"""
+    run = Lockstep(start_m=100e-6, seed=seed)
+    run.settle(100e-6)
+    run.ticks(200)
+    run.command(cmd.JogVelocity(10e-6))
+    run.ticks(jog_ms)
+    at_stop = run.servo.position_m
+    run.command(cmd.Stop())
+    positions = []
+    for _ in range(1500):
+        run.ticks(1)
+        positions.append(run.servo.position_m)
+    assert max(positions) - at_stop < 2.0e-6, f"ran {(max(positions) - at_stop) * 1e6:.2f} um on"
+    assert run.servo.mode == Mode.HOLDING
+    assert abs(positions[-1] - at_stop) < 0.1e-6
