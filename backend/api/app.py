@@ -5,7 +5,7 @@ zero. One uvicorn worker only: a second would start a second control loop on the
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,6 +49,36 @@ class Settings:
     public_read: bool = False  # with a token: reads open to anyone (--public-read)
     viser: bool = True  # the 3D scene, on loopback; off for headless test servers
     frontend_dir: Path = FRONTEND_DIR
+
+
+def _plain_errors(raw: Sequence[Any]) -> list[dict[str, Any]]:
+    """Validation errors as a user reads them. A field that may be left out is "a number or
+    nothing" to the validator, which reports a bad number against both: "should be a finite
+    number" at loc (..., "target_um", "float") and "should be None" at (..., "none"). The
+    second says nothing to someone who sent a number, so it goes, and the first is reported at
+    the field itself."""
+    errors = [
+        {
+            "loc": list(e.get("loc", ())),
+            "msg": e.get("msg", ""),
+            "type": e.get("type", "value_error"),
+        }
+        for e in raw
+    ]
+    branches = {
+        tuple(e["loc"][:-1])
+        for e in errors
+        if e["type"] == "none_required" and e["loc"] and e["loc"][-1] == "none"
+    }
+    plain = []
+    for e in errors:
+        parent = tuple(e["loc"][:-1])
+        if parent in branches:
+            if e["type"] == "none_required":
+                continue
+            e["loc"] = list(parent)
+        plain.append(e)
+    return plain
 
 
 def create_app(settings: Settings, service: ConsoleService) -> FastAPI:
@@ -97,14 +127,7 @@ def create_app(settings: Settings, service: ConsoleService) -> FastAPI:
     @app.exception_handler(RequestValidationError)
     async def validation(_: Request, exc: RequestValidationError) -> JSONResponse:
         # The echoed input may be NaN or infinity, which JSON cannot carry: name it in words.
-        errors = [
-            {
-                "loc": list(e.get("loc", ())),
-                "msg": e.get("msg", ""),
-                "type": e.get("type", "value_error"),
-            }
-            for e in exc.errors()
-        ]
+        errors = _plain_errors(exc.errors())
         return JSONResponse(
             status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, content={"detail": errors}
         )

@@ -33,6 +33,12 @@ COORDINATED_LEAD_S = 0.02
 __all__ = ["AxisSpec", "ConsoleService", "InvalidInput", "NoAnswer", "Refused"]
 
 
+def _um_text(value_um: float) -> str:
+    """A target in um for a message: to 0.1 nm, or in e-notation when absurdly far (1e308 um
+    written out is 300 digits)."""
+    return f"{value_um:.4f}" if abs(value_um) < 1e9 else f"{value_um:.6g}"
+
+
 class InvalidInput(ValueError):  # noqa: N818 - an HTTP 422, named as users see it
     """A value out of its limits: names the field and the limit."""
 
@@ -124,7 +130,7 @@ class ConsoleService:
         if not cfg.within(target_m):
             raise InvalidInput(
                 field,
-                f"{field}: the target {target_m * 1e6:.4f} um is outside the soft limits "
+                f"{field}: the target {_um_text(target_m * 1e6)} um is outside the soft limits "
                 f"{um(cfg.soft_min_m):g} to {um(cfg.soft_max_m):g} um",
             )
 

@@ -36,13 +36,15 @@ def test_sensor_dropout_faults_the_stage_with_the_drive_at_zero(server: Server) 
         assert "sensor" in state["fault"]
         assert state["position_um"] is None  # no reading, not a stale number
 
-        # The telemetry stream shows the fault too.
-        while True:
+        # The telemetry stream shows the fault too. A sample's VCM voltage is the amplifier's
+        # output at its reading: the first fault sample shows the drive the fault found, every
+        # one after it the drive at zero.
+        faulted: list[dict[str, object]] = []
+        while len(faulted) < 20:
             samples = json.loads(ws.recv(timeout=2.0))["samples"]
-            faulted = [s for s in samples if s["mode"] == "fault"]
-            if faulted:
-                break
-        assert faulted[-1]["vcm_voltage_v"] == 0 and faulted[-1]["position_um"] is None
+            faulted += [s for s in samples if s["mode"] == "fault"]
+        assert all(s["position_um"] is None for s in faulted)
+        assert [s["vcm_voltage_v"] for s in faulted[1:]] == [0] * (len(faulted) - 1)
 
         refused = client.post("/move", json={"target_um": 100.0})
         assert refused.status_code == 409

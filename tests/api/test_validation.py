@@ -169,3 +169,23 @@ def test_an_invalid_config_patch_is_422_and_changes_nothing(
     assert response.status_code == 422, response.text
     assert named in response.text
     assert api.get("/config").json() == before
+
+
+@pytest.mark.parametrize(
+    ("raw", "msg"),
+    [
+        ('{"target_um": 1e309}', "Input should be a finite number"),
+        ('{"target_um": NaN}', "Input should be a finite number"),
+        ('{"target_um": 1e308}', "target_um: the target 1e+308 um is outside the soft limits"),
+    ],
+)
+def test_a_bad_number_gets_one_error_at_its_field_in_words_a_user_can_read(
+    api: httpx.Client, raw: str, msg: str
+) -> None:
+    """One error per bad field, at the field: not a second "should be None" for the number
+    that may be left out, nor 300 digits of 1e308 written out."""
+    response = api.post("/move", content=raw, headers=JSON)
+    assert response.status_code == 422
+    (error,) = response.json()["detail"]
+    assert error["loc"] == ["body", "target_um"]
+    assert error["msg"].startswith(msg) and len(error["msg"]) < 120, error["msg"]
