@@ -34,12 +34,15 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from backend.hardware.stage import TICK_S
 from backend.records import LIVE_COLUMNS, TELEMETRY, Mode
 from backend.runtime.telemetry import TelemetryRing
 
 PERIOD_S = 0.025
 BOUND_S = 2.0  # no reader is sent a backlog older than this
-QUEUE_MESSAGES = round(BOUND_S / PERIOD_S)
+# The bound in samples, not messages: a publisher made late by a busy machine puts more than
+# PERIOD_S of samples in a message (80 messages held 2,127 samples on CI).
+BOUND_SAMPLES = round(BOUND_S / TICK_S)
 PING_INTERVAL_S = 1.0
 PING_TIMEOUT_S = BOUND_S
 _DECIMALS = {c.name: c.decimals for c in TELEMETRY}
@@ -62,6 +65,7 @@ class Subscriber:
 
     axis: str = "x"
     pending: deque[Message] = field(default_factory=deque)
+    pending_samples: int = 0
     dropped: int = 0  # samples never sent to this client
     pending_dropped: int = 0  # of those, not yet reported to it
     sent: int = 0
@@ -73,8 +77,10 @@ class Subscriber:
 
     def put(self, message: Message) -> None:
         self.pending.append(message)
-        while len(self.pending) > QUEUE_MESSAGES:
+        self.pending_samples += message.samples
+        while self.pending_samples > BOUND_SAMPLES and len(self.pending) > 1:
             old = self.pending.popleft()
+            self.pending_samples -= old.samples
             self.dropped += old.samples
             self.pending_dropped += old.samples
         self.wake.set()
@@ -88,6 +94,7 @@ class Subscriber:
         """Everything pending as one message, with the count of samples left out before it."""
         messages = list(self.pending)
         self.pending.clear()
+        self.pending_samples = 0
         head = f'{{"axis": "{self.axis}", '
         if self.pending_dropped:
             head += f'"dropped": {self.pending_dropped}, '
