@@ -7,8 +7,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, NoReturn
 
 
@@ -17,6 +19,22 @@ class _Parser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"piezo-console: error: {message}\n")
+
+
+DATA_ENV = "PIEZO_CONSOLE_DATA"
+
+
+def _data_dir(given: str | None) -> tuple[Path, str]:
+    """Where the console keeps its data, and what said so: --data-dir, else PIEZO_CONSOLE_DATA,
+    else the platform's user data directory (never the directory the server was started in)."""
+    if given:
+        return Path(given).expanduser().resolve(), "--data-dir"
+    env = os.environ.get(DATA_ENV)
+    if env:
+        return Path(env).expanduser().resolve(), DATA_ENV
+    import platformdirs
+
+    return Path(platformdirs.user_data_dir("piezo-console", appauthor=False)), "data directory"
 
 
 def _print_json_or_table(result: dict[str, Any], as_json: bool, table: str) -> None:
@@ -161,10 +179,8 @@ def _scenario(args: argparse.Namespace) -> int:
 
 def _serve(args: argparse.Namespace) -> int:
     import ipaddress
-    import os
     import signal
     import socket
-    from pathlib import Path
 
     import uvicorn
 
@@ -208,11 +224,11 @@ def _serve(args: argparse.Namespace) -> int:
             ]
     except ConfigError as exc:
         raise _UsageError(str(exc)) from None
-    data_dir = Path(args.data_dir)
+    data_dir, whence = _data_dir(args.data_dir)
     try:
         data_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise _UsageError(f"--data-dir {data_dir}: {exc.strerror}") from None
+        raise _UsageError(f"{whence} {data_dir}: {exc.strerror}") from None
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -383,7 +399,11 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--host", default="127.0.0.1", help="listen address (default loopback)")
     serve.add_argument("--port", type=int, default=8000, help="port (default 8000; 0: any)")
     serve.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")
-    serve.add_argument("--data-dir", default="data", help="recorded runs and audit log")
+    serve.add_argument(
+        "--data-dir",
+        help="recorded runs and the audit log (default: PIEZO_CONSOLE_DATA, else the user's "
+        "data directory, e.g. ~/.local/share/piezo-console)",
+    )
     serve.add_argument(
         "--token", help="bearer token every request but /health needs (or PIEZO_CONSOLE_TOKEN)"
     )
@@ -407,7 +427,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     serve.set_defaults(run=_serve)
 
-    scen = sub.add_parser("scenario", help="run a scenario in simulated time (spec/metrics.md)")
+    scen = sub.add_parser(
+        "scenario",
+        help="run a scenario in simulated time (settle time to the tolerance, final error)",
+    )
     scen.add_argument("scenario", help="paper, random or moves")
     scen.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")
     scen.add_argument("--controller", default="hybrid", help="hybrid (default), paper or pid")

@@ -40,7 +40,11 @@ from backend.runtime.service import ConsoleService, InvalidInput, NoAnswer, Refu
 
 PREFIX = "/api/v1"
 AXIS_PREFIX = PREFIX + "/axes/{axis}"
-FRONTEND_DIR = Path(__file__).resolve().parents[2] / "frontend"
+# The page: inside the package where a wheel put it (setup.py), else frontend/ of the checkout
+# of an editable install.
+PACKAGED_PAGE = Path(__file__).resolve().parents[1] / "web"
+CHECKOUT_PAGE = Path(__file__).resolve().parents[2] / "frontend"
+FRONTEND_DIR = PACKAGED_PAGE if PACKAGED_PAGE.is_dir() else CHECKOUT_PAGE
 
 
 @dataclass(frozen=True, slots=True)
@@ -262,6 +266,25 @@ def _axis_operations(schema: dict[str, Any], axes: list[str]) -> None:
                     }
 
 
+def _page_missing(frontend: Path) -> str | None:
+    """What keeps the page from being served, in words that say how to mend it; None if whole."""
+    needed = [
+        frontend / "index.html",
+        frontend / "src" / "console.js",
+        frontend / "src" / "console.css",
+        frontend / "node_modules" / "uplot" / "dist" / "uPlot.iife.min.js",
+        frontend / "node_modules" / "uplot" / "dist" / "uPlot.min.css",
+    ]
+    absent = [str(p) for p in needed if not p.is_file()]
+    if not absent:
+        return None
+    if frontend == CHECKOUT_PAGE:
+        mend = "in the checkout, scripts/setup.sh fetches uPlot into frontend/node_modules"
+    else:
+        mend = "reinstall the package from a wheel built with its page (pip wheel .)"
+    return f"the browser console is not installed: missing {', '.join(absent)}; {mend}"
+
+
 def _mount_frontend(app: FastAPI, frontend: Path) -> None:
     """The browser console at /, its script and styles, and uPlot from node_modules (installed
     by scripts/setup.sh from the npm registry; never committed)."""
@@ -270,11 +293,9 @@ def _mount_frontend(app: FastAPI, frontend: Path) -> None:
 
     @app.get("/", include_in_schema=False)
     def page() -> FileResponse:
-        if not index.is_file() or not uplot.is_dir():
-            raise HTTPException(
-                status.HTTP_503_SERVICE_UNAVAILABLE,
-                "the browser console is not installed: run scripts/setup.sh",
-            )
+        missing = _page_missing(frontend)
+        if missing:
+            raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, missing)
         return FileResponse(index, media_type="text/html")
 
     @app.get("/favicon.ico", include_in_schema=False)

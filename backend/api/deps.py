@@ -169,6 +169,16 @@ def require_read_token(
         _check(request, credentials)
 
 
+def may_read(request: Request, credentials: HTTPAuthorizationCredentials | None) -> bool:
+    """Whether this request may read (require_read_token without the 401), for answers open to
+    all that say more to a reader."""
+    try:
+        require_read_token(request, credentials)
+    except HTTPException:
+        return False
+    return True
+
+
 AuthDep = Depends(require_token)
 ReadDep = Depends(require_read_token)
 

@@ -127,6 +127,12 @@ class Status(BaseModel):
     status: str
 
 
+class Health(Status):
+    data_dir: str | None = Field(
+        None, description="where runs and the audit log are kept (to callers who may read)"
+    )
+
+
 class LeaseView(BaseModel):
     holder: str | None = Field(description="the holder's display name (X-Client-Id), or null")
     since_s: float | None = Field(description="s since the lease was taken")
@@ -198,6 +204,20 @@ class RunInfo(BaseModel):
     status: Literal["recording", "complete", "interrupted"]
     bytes: int = Field(description="size of its telemetry.csv, bytes")
     samples: int = Field(description="1 kHz samples written")
+
+
+class PastMove(BaseModel):
+    move_id: str
+    axis: str
+    received_wall: float = Field(description="when the console accepted it, s since the epoch")
+    status: str = Field(description="settled, stopped, failed or superseded")
+    target_um: float
+    start_um: float | None
+    client: str | None
+    reason: str | None
+    settle_s: float | None
+    final_error_nm: float | None
+    metrics: dict[str, Any] | None
 
 
 class Scene(BaseModel):

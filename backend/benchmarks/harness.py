@@ -34,14 +34,16 @@ class ProcessExited(AssertionError):  # noqa: N818 - what a test or a bench sees
 class Process:
     """A child process; its stdout and stderr lines are kept, and stdout's can be waited for."""
 
-    def __init__(self, args: list[str], env: dict[str, str] | None = None) -> None:
+    def __init__(
+        self, args: list[str], env: dict[str, str] | None = None, cwd: Path = REPO
+    ) -> None:
         env = dict(os.environ if env is None else env)
         env.pop("PIEZO_CONSOLE_TOKEN", None)  # a token only when the args give one
         env["PYTHONUNBUFFERED"] = "1"
         self.args = args
         self.proc = subprocess.Popen(
             args,
-            cwd=REPO,
+            cwd=cwd,
             env=env,
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,

@@ -16,6 +16,7 @@ import numpy as np
 from backend.records import TELEMETRY, TELEMETRY_NAMES, Mode
 from backend.runtime.axis import MoveRecord
 from backend.runtime.metrics import move_metrics
+from backend.runtime.store import MoveQuery, RunQuery, Store
 from backend.runtime.telemetry import TelemetryRing
 
 COLUMNS = ("seq", *TELEMETRY_NAMES)
@@ -51,6 +52,8 @@ class _Stream:
         if len(cols["seq"]):
             self.next_seq = int(cols["seq"][-1]) + 1
             self._record(cols)
+            if self.run is not None:
+                self.recorder.store.run_written(self.run["run_id"], self.run["samples"])
 
     def _record(self, cols: dict[str, np.ndarray]) -> None:
         modes = cols["mode"]
@@ -93,6 +96,7 @@ class _Stream:
             "samples": 0,
         }
         _write_json(folder / "meta.json", self.run)
+        self.recorder.store.run_started(self.run)
         self.file = (folder / "telemetry.csv").open("a", encoding="utf-8", newline="")
         self.file.write(",".join(COLUMNS) + "\n")
         self.rest = 0
@@ -122,6 +126,9 @@ class _Stream:
             self.file = None
         self.run["ended_wall"] = time.time()
         _write_json(self.recorder.runs_dir / self.run["run_id"] / "meta.json", self.run)
+        self.recorder.store.run_ended(
+            self.run["run_id"], self.run["ended_wall"], self.run["samples"]
+        )
         self.run = None
 
 
@@ -129,11 +136,13 @@ class Recorder:
     """Every motion of every axis at 1 kHz into the data directory, and the metrics of finished
     moves. Runs in its own thread, a few times a second: it copies new samples out of each
     axis's ring and appends them to that axis's open run, flushed each pass, so a crash loses
-    well under a second. Each run has a meta.json; one without an end time was interrupted."""
+    well under a second. Each run has a folder (meta.json, telemetry.csv) and a row in the
+    index (backend.runtime.store), as has every finished move with its metrics."""
 
     def __init__(self, data_dir: Path) -> None:
         self.runs_dir = data_dir / "runs"
         self.runs_dir.mkdir(parents=True, exist_ok=True)
+        self.store = Store(data_dir)
         self._streams: dict[str, _Stream] = {}
         self._finished: queue.SimpleQueue[MoveRecord] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -163,20 +172,18 @@ class Recorder:
         for stream in self._streams.values():
             stream.end()
 
-    def runs(self) -> list[dict[str, Any]]:
-        """Every run in the data directory, oldest first; those open now say "recording"
-        (with the samples written so far)."""
-        open_runs = {
-            run["run_id"]: dict(run)
-            for run in (stream.run for stream in list(self._streams.values()))
-            if run is not None
-        }
-        return [
-            info | open_runs[info["run_id"]] | {"status": "recording"}
-            if info["run_id"] in open_runs
-            else info
-            for info in list_runs(self.runs_dir.parent)
-        ]
+    def runs(self, query: RunQuery | None = None) -> list[dict[str, Any]]:
+        """The runs the query asks for (all, by default), oldest first: "recording" while
+        they are (with the samples written so far), "complete", or "interrupted"."""
+        runs = self.store.runs(query or RunQuery())
+        for run in runs:
+            csv = self.runs_dir / run["run_id"] / "telemetry.csv"
+            run["bytes"] = csv.stat().st_size if csv.exists() else 0
+        return runs
+
+    def moves(self, query: MoveQuery | None = None) -> list[dict[str, Any]]:
+        """Finished moves with their metrics, oldest first."""
+        return self.store.moves(query or MoveQuery())
 
     def move_finished(self, move: MoveRecord) -> None:
         """Called from an axis's event pump; the metrics are computed here, off that thread."""
@@ -191,9 +198,11 @@ class Recorder:
             stream.step()
         while True:
             try:
-                self._metrics(self._finished.get_nowait())
+                move = self._finished.get_nowait()
             except queue.Empty:
                 break
+            self._metrics(move)
+            self.store.move_finished(move.as_dict(), move.received_wall)
 
     def _metrics(self, move: MoveRecord) -> None:
         stream = self._streams.get(move.axis)
@@ -230,17 +239,3 @@ class Recorder:
         move.metrics = {
             k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in d.items()
         }
-
-
-def list_runs(data_dir: Path) -> list[dict[str, Any]]:
-    runs = []
-    for meta in sorted((data_dir / "runs").glob("*/meta.json")):
-        try:
-            info = json.loads(meta.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError):
-            continue
-        info["status"] = "complete" if info.get("ended_wall") else "interrupted"
-        csv = meta.parent / "telemetry.csv"
-        info["bytes"] = csv.stat().st_size if csv.exists() else 0
-        runs.append(info)
-    return runs

@@ -24,6 +24,7 @@ from backend.runtime.lease import Caller, ControlLease, Refused
 from backend.runtime.loopproc import LoopStartError
 from backend.runtime.recorder import Recorder
 from backend.runtime.servo import um
+from backend.runtime.store import MoveQuery, RunQuery
 from backend.runtime.worker import Ready
 
 MAX_JOG_SPEED_M_S = 5e-3
@@ -381,8 +382,11 @@ class ConsoleService:
             "link": axis.link,
         }
 
-    def runs(self) -> list[dict[str, Any]]:
-        return self.recorder.runs()
+    def runs(self, query: RunQuery | None = None) -> list[dict[str, Any]]:
+        return self.recorder.runs(query)
+
+    def past_moves(self, query: MoveQuery | None = None) -> list[dict[str, Any]]:
+        return self.recorder.moves(query)
 
     def move_record(self, move_id: str, axis_name: str | None = None) -> MoveRecord | None:
         if axis_name is not None:

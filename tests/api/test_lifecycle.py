@@ -149,3 +149,27 @@ def test_a_run_being_recorded_says_so_and_downloads_while_it_grows(server: Serve
         assert done["status"] == "complete" and done["samples"] > 500
         whole = api.get(f"/runs/{done['run_id']}/telemetry.csv").text
         assert len(whole.splitlines()) == done["samples"] + 1
+
+
+def test_past_moves_are_kept_across_a_restart_and_found_by_target_and_settle_time(
+    start_server: Callable[..., Server], tmp_path: Path
+) -> None:
+    """GET /moves: every finished move with its metrics, from the index in the data directory,
+    so a lab can ask for the moves to one target that took longer than some time."""
+    first = start_server(tmp_path)
+    with first.client() as client:
+        records = [wait_for_move(client, move(client, target_um=t)) for t in (150, 300, 150)]
+    assert [r["status"] for r in records] == ["settled"] * 3
+    first.terminate()
+    second = start_server(tmp_path)
+    with second.client() as client:
+        listed = client.get("/moves").json()
+        assert [m["move_id"] for m in listed] == [r["move_id"] for r in records]
+        assert [m["settle_s"] for m in listed] == [r["metrics"]["settle_s"] for r in records]
+        to_150 = client.get("/moves", params={"target_min_um": 149, "target_max_um": 151})
+        assert [m["target_um"] for m in to_150.json()] == [150.0, 150.0]
+        slowest = max(r["metrics"]["settle_s"] for r in records)
+        slow = client.get("/moves", params={"settle_min_s": slowest}).json()
+        assert [m["metrics"]["settle_s"] for m in slow] == [slowest]
+        refused = client.get("/moves", params={"limit": 0})
+        assert refused.status_code == 422 and "limit" in refused.text

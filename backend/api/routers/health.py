@@ -1,18 +1,31 @@
 from __future__ import annotations
 
-from fastapi import APIRouter, Request
+from typing import Annotated
 
-from backend.api.deps import ReadDep
+from fastapi import APIRouter, Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials
+
+from backend.api.deps import ReadDep, ServiceDep, bearer, may_read
 from backend.api.errors import responses
-from backend.api.schemas import Scene, Status
+from backend.api.schemas import Health, Scene
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/health", response_model=Status, responses=responses())
-def health() -> dict[str, str]:
-    """{"status": "ok"} while the server answers (open to all, for health checks)."""
-    return {"status": "ok"}
+@router.get(
+    "/health", response_model=Health, response_model_exclude_none=True, responses=responses()
+)
+def health(
+    request: Request,
+    service: ServiceDep,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)] = None,
+) -> dict[str, str]:
+    """{"status": "ok"} while the server answers (open to all, for health checks); to a caller
+    who may read, also where the console keeps its data (`data_dir`)."""
+    out = {"status": "ok"}
+    if may_read(request, credentials):
+        out["data_dir"] = str(service.data_dir)
+    return out
 
 
 @router.get("/scene", dependencies=[ReadDep], response_model=Scene, responses=responses())

@@ -6,24 +6,90 @@ from collections.abc import Iterator
 from pathlib import Path as PathType
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Path, status
+from fastapi import APIRouter, HTTPException, Path, Query, status
 from fastapi.responses import StreamingResponse
 
 from backend.api.deps import AxisDep, ReadDep, ServiceDep
 from backend.api.errors import responses
-from backend.api.schemas import RunInfo
+from backend.api.schemas import PastMove, RunInfo
+from backend.runtime.store import MAX_PAGE, MoveQuery, RunQuery
 
 router = APIRouter(tags=["runs"])
 files = APIRouter(tags=["runs"])  # a run's data, by its id (of whichever axis)
 RUN_ID = re.compile(r"^[0-9]{8}-[0-9]{6}-[0-9]{3,}$")
 
 
-@router.get("/runs", dependencies=[ReadDep], response_model=list[RunInfo], responses=responses())
-def runs(service: ServiceDep, axis: AxisDep) -> list[dict[str, Any]]:
-    """Every recorded motion (of every axis, or of the axis in the path), oldest first:
-    "recording" while it is, "complete", or "interrupted" (the server stopped before the run
-    ended: a crash or a kill)."""
-    return [run for run in service.runs() if axis is None or run.get("axis") == axis]
+@router.get("/runs", dependencies=[ReadDep], response_model=list[RunInfo], responses=responses(422))
+def runs(
+    service: ServiceDep,
+    axis: AxisDep,
+    status_: str | None = Query(
+        None,
+        alias="status",
+        pattern="^(recording|complete|interrupted)$",
+        description="only runs in this status",
+    ),
+    since: float | None = Query(
+        None, ge=0.0, le=1e11, description="started at or after, s since epoch"
+    ),
+    until: float | None = Query(
+        None, ge=0.0, le=1e11, description="started before, s since the epoch"
+    ),
+    limit: int = Query(1000, ge=1, le=MAX_PAGE, description="at most this many"),
+    offset: int = Query(0, ge=0, le=10**9, description="skip this many (paging)"),
+) -> list[dict[str, Any]]:
+    """Recorded motion (of every axis, or of the axis in the path), oldest first: "recording"
+    while it is, "complete", or "interrupted" (the server stopped before the run ended: a
+    crash or a kill; so marked at the next start)."""
+    return service.runs(RunQuery(axis, status_, since, until, limit, offset))
+
+
+@router.get(
+    "/moves", dependencies=[ReadDep], response_model=list[PastMove], responses=responses(422)
+)
+def past_moves(
+    service: ServiceDep,
+    axis: AxisDep,
+    status_: str | None = Query(
+        None,
+        alias="status",
+        pattern="^(settled|stopped|failed|superseded)$",
+        description="the outcome",
+    ),
+    since: float | None = Query(
+        None, ge=0.0, le=1e11, description="received at or after, s since epoch"
+    ),
+    until: float | None = Query(
+        None, ge=0.0, le=1e11, description="received before, s since the epoch"
+    ),
+    target_min_um: float | None = Query(
+        None, ge=-1e6, le=1e6, description="target at or above, um"
+    ),
+    target_max_um: float | None = Query(
+        None, ge=-1e6, le=1e6, description="target at or below, um"
+    ),
+    settle_min_s: float | None = Query(None, ge=0.0, le=1e6, description="settled in >= s"),
+    settle_max_s: float | None = Query(None, ge=0.0, le=1e6, description="settled in <= s"),
+    limit: int = Query(100, ge=1, le=MAX_PAGE, description="at most this many"),
+    offset: int = Query(0, ge=0, le=10**9, description="skip this many (paging)"),
+) -> list[dict[str, Any]]:
+    """Finished moves with their metrics (of every axis, or of the axis in the path), oldest
+    first, kept across restarts: e.g. `?target_min_um=399&target_max_um=401&settle_min_s=0.3
+    &since=...` for every move to 400 um since then that took longer than 0.3 s."""
+    return service.past_moves(
+        MoveQuery(
+            axis,
+            status_,
+            since,
+            until,
+            target_min_um,
+            target_max_um,
+            settle_min_s,
+            settle_max_s,
+            limit,
+            offset,
+        )
+    )
 
 
 @files.get(
