@@ -351,7 +351,11 @@ def _bench_realtime(args: argparse.Namespace) -> int:
         raise _UsageError("--hogs must be 0..64 and --clients 0..200")
     if not 1 <= args.axes <= 8:
         raise _UsageError(f"--axes must be 1..8, got {args.axes}")
-    result = run_bench(args.minutes, args.clients, args.hogs, args.lockstep_moves, args.axes)
+    if args.horizon_ms is not None and not 1 <= args.horizon_ms <= 200:
+        raise _UsageError(f"--horizon-ms must be 1..200, got {args.horizon_ms}")
+    result = run_bench(
+        args.minutes, args.clients, args.hogs, args.lockstep_moves, args.axes, args.horizon_ms
+    )
     _print_json_or_table(result, args.json, format_table(result))
     return 0
 
@@ -495,6 +499,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b_rt.add_argument(
         "--axes", type=int, default=1, help="axes, each on an emulator of its own (default 1)"
+    )
+    b_rt.add_argument(
+        "--horizon-ms",
+        type=int,
+        default=None,
+        help="each board's command horizon, ms (default: the link's, 50 over TCP)",
     )
     b_rt.set_defaults(run=_bench_realtime)
 

@@ -363,7 +363,7 @@ class _Calls:
     # state and configuration
     @_Call
     def health(self) -> Steps[dict[str, Any]]:
-        """{"status": "ok"} when the server answers."""
+        """{"status": "ok"} when the server answers (and, to a reader, its "data_dir")."""
         return (yield _Request("GET", "/health"))
 
     @_Call

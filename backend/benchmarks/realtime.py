@@ -256,6 +256,7 @@ def _run(
     hogs: int,
     tmp: Path,
     stall: bool,
+    horizon_ms: int | None = None,
 ) -> dict[str, Any]:
     """One console with an axis per emulator (a board each), the moves, the figures."""
     mode = "--realtime" if realtime else "--lockstep"
@@ -269,8 +270,9 @@ def _run(
             procs.append(emulators[axis])
         data = tmp / ("rt" if realtime else "lock")
         config = tmp / f"console-{'rt' if realtime else 'lock'}.toml"
+        horizon = f"horizon_ms = {horizon_ms}\n" if horizon_ms is not None else ""
         config.write_text(
-            "".join(f'[axes.{a}]\nstage = "{e.tcp_url}"\n' for a, e in emulators.items()),
+            "".join(f'[axes.{a}]\nstage = "{e.tcp_url}"\n{horizon}' for a, e in emulators.items()),
             encoding="utf-8",
         )
         console = Console(data, "--no-viser", "--config", str(config))
@@ -311,7 +313,9 @@ def run_bench(
     hogs: int | None = None,
     lockstep_moves: int | None = None,
     axes: int = 1,
+    horizon_ms: int | None = None,
 ) -> dict[str, Any]:
+    """horizon_ms: each board's command horizon (default: the link's, 50 ms over TCP)."""
     hogs = 2 if hogs is None else hogs
     count = max(2, round(minutes * 60.0 / MOVE_PERIOD_S))
     rng = np.random.default_rng(7)
@@ -320,7 +324,7 @@ def run_bench(
     }
     with tempfile.TemporaryDirectory() as tmp_dir:
         tmp = Path(tmp_dir)
-        rt = _run(True, targets, clients, hogs, tmp, stall=True)
+        rt = _run(True, targets, clients, hogs, tmp, stall=True, horizon_ms=horizon_ms)
         n = lockstep_moves or count
         lock = _run(False, {a: t[:n] for a, t in targets.items()}, clients, hogs, tmp, stall=False)
     ratio = rt["settle_p50_s"] / lock["settle_p50_s"] if lock["settle_p50_s"] else float("nan")

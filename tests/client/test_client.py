@@ -269,4 +269,4 @@ def test_an_axis_view_and_a_coordinated_move_on_a_two_axis_console(xy_server: Se
                 break
         assert {s["axis"] for s in only_y} == {"y"}
         y.close()  # a view closes nothing
-        assert console.health() == {"status": "ok"}
+        assert console.health()["status"] == "ok"

@@ -137,7 +137,7 @@ def test_the_compose_demo_builds_comes_up_and_moves_the_stage_within_10_nm(
 
         t0 = time.monotonic()
         with ConsoleClient(base_url, client_id="smoke") as console:
-            assert console.health() == {"status": "ok"}
+            assert console.health() == {"status": "ok", "data_dir": "/data"}
             samples = list(itertools.islice(console.telemetry(), 50))
             assert [s["seq"] for s in samples] == list(
                 range(samples[0]["seq"], samples[0]["seq"] + 50)
