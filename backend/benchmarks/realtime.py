@@ -97,12 +97,17 @@ def _moves(http: httpx.Client, targets: dict[str, list[float]]) -> dict[str, Any
         due = t0 + k * MOVE_PERIOD_S
         time.sleep(max(0.0, due - time.monotonic()))
         for axis, axis_targets in targets.items():
-            state = http.get(f"/axes/{axis}/state").json()
-            if state["mode"] in ("fault", "estop"):
-                faults[axis].append(str(state["fault"]))
-                http.post(f"/axes/{axis}/reset")
-                time.sleep(0.2)
-            r = http.post(f"/axes/{axis}/move", json={"target_um": axis_targets[k]})
+            try:
+                state = http.get(f"/axes/{axis}/state").json()
+                if state["mode"] in ("fault", "estop"):
+                    faults[axis].append(str(state["fault"]))
+                    http.post(f"/axes/{axis}/reset")
+                    time.sleep(0.2)
+                r = http.post(f"/axes/{axis}/move", json={"target_um": axis_targets[k]})
+            except httpx.HTTPError as exc:  # a console too starved to answer: a move not made
+                ids[axis].append("")
+                refusals.append(f"{axis}: no answer ({type(exc).__name__})")
+                continue
             ids[axis].append(r.json()["move_id"] if r.status_code == 202 else "")
             if r.status_code != 202:
                 refusals.append(f"{axis}: {r.status_code} {r.text[:200]}")
