@@ -15,6 +15,7 @@ import enum
 import mmap
 import os
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +27,9 @@ from backend.runtime.telemetry import CAPACITY, TelemetryRing, ring_bytes
 LAG_HISTORY = 1 << 16
 TEXT_BYTES = 1024
 _SHM_DIR = "/dev/shm" if os.path.isdir("/dev/shm") else tempfile.gettempdir()
+
+
+READ_PATIENCE_S = 0.05  # a reader waits this long for the loop to finish a write
 
 
 class S(enum.IntEnum):
@@ -136,6 +140,7 @@ class AxisShared:
         self._lags = np.ndarray((LAG_HISTORY,), dtype=np.float64, buffer=buf, offset=off)
         off += 8 * LAG_HISTORY
         self._text = np.ndarray((TEXT_BYTES,), dtype=np.uint8, buffer=buf, offset=off)
+        self._last: tuple[np.ndarray, str | None] | None = None  # the last consistent read
         off += TEXT_BYTES
         self.ring = TelemetryRing(capacity, buf[off : off + ring_bytes(capacity)])
         self._buf = buf
@@ -229,16 +234,33 @@ class AxisShared:
         return self._lags[: min(n, LAG_HISTORY)].copy()
 
     def read(self) -> StateView:
-        """A consistent copy of the state (the loop never holds the lock for long)."""
-        for _ in range(1000):
+        """A consistent copy of the state. The loop holds a write for microseconds, but it can
+        be stopped or preempted in the middle of one (SIGSTOP, a busy host): then the reader
+        waits up to READ_PATIENCE_S, sleeping, and else answers with the last consistent copy
+        (a stuck loop is the supervisor's to report; a state request must still answer; 1000
+        bare retries used to run out in microseconds and answer 500)."""
+        deadline = None
+        while True:
             v0 = self._state[S.VERSION]
-            if int(v0) % 2:
-                continue
-            s = self._state.copy()
-            n = int(s[S.TEXT_LEN])
-            text = bytes(self._text[:n]).decode(errors="replace") if n >= 0 else None
-            if self._state[S.VERSION] == v0:
+            if not int(v0) % 2:
+                s = self._state.copy()
+                n = int(s[S.TEXT_LEN])
+                text = bytes(self._text[:n]).decode(errors="replace") if n >= 0 else None
+                if self._state[S.VERSION] == v0:
+                    self._last = (s, text)
+                    break
+            now = time.monotonic()
+            if deadline is None:
+                deadline = now + READ_PATIENCE_S
+            elif now > deadline:
+                if self._last is not None:
+                    s, text = self._last
+                else:
+                    s = self._state.copy()
+                    n = int(s[S.TEXT_LEN])
+                    text = bytes(self._text[:n]).decode(errors="replace") if n >= 0 else None
                 break
+            time.sleep(0.0002)
         return StateView(
             mode=Mode.from_code(int(s[S.MODE])),
             position_m=float(s[S.POSITION_M]),
