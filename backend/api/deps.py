@@ -169,14 +169,15 @@ def require_read_token(
         _check(request, credentials)
 
 
-def may_read(request: Request, credentials: HTTPAuthorizationCredentials | None) -> bool:
+def may_read(request: Request) -> bool:
     """Whether this request may read (require_read_token without the 401), for answers open to
-    all that say more to a reader."""
-    try:
-        require_read_token(request, credentials)
-    except HTTPException:
-        return False
-    return True
+    all that say more to a reader. The header is read here, not declared: a route open to all
+    must not announce a security scheme it does not enforce."""
+    if request.app.state.public_read or request.app.state.token is None:
+        return True
+    scheme, _, given = request.headers.get("authorization", "").partition(" ")
+    token: str = request.app.state.token
+    return scheme.lower() == "bearer" and hmac.compare_digest(given.encode(), token.encode())
 
 
 AuthDep = Depends(require_token)

@@ -1,11 +1,8 @@
 from __future__ import annotations
 
-from typing import Annotated
+from fastapi import APIRouter, Request
 
-from fastapi import APIRouter, Depends, Request
-from fastapi.security import HTTPAuthorizationCredentials
-
-from backend.api.deps import ReadDep, ServiceDep, bearer, may_read
+from backend.api.deps import ReadDep, ServiceDep, may_read
 from backend.api.errors import responses
 from backend.api.schemas import Health, Scene
 
@@ -15,15 +12,11 @@ router = APIRouter(tags=["health"])
 @router.get(
     "/health", response_model=Health, response_model_exclude_none=True, responses=responses()
 )
-def health(
-    request: Request,
-    service: ServiceDep,
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)] = None,
-) -> dict[str, str]:
+def health(request: Request, service: ServiceDep) -> dict[str, str]:
     """{"status": "ok"} while the server answers (open to all, for health checks); to a caller
     who may read, also where the console keeps its data (`data_dir`)."""
     out = {"status": "ok"}
-    if may_read(request, credentials):
+    if may_read(request):
         out["data_dir"] = str(service.data_dir)
     return out
 
