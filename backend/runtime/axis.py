@@ -179,6 +179,12 @@ class Axis:
     def stop(self) -> None:
         self.loop.stop()
 
+    @property
+    def halts(self) -> int:
+        """How many stops and e-stops this axis has been sent: a hold-to-jog that one of them
+        ended stays ended (its renewals do not start it again)."""
+        return self.shared.stop_rung + self.shared.estop_rung
+
     def estop(self) -> None:
         self.loop.estop()
 

@@ -40,6 +40,10 @@ def _um_text(value_um: float) -> str:
     return f"{value_um:.4f}" if abs(value_um) < 1e9 else f"{value_um:.6g}"
 
 
+class JogEnded(Refused):
+    """A hold-to-jog renewed after a Stop or E-STOP ended it."""
+
+
 class InvalidInput(ValueError):  # noqa: N818 - an HTTP 422, named as users see it
     """A value out of its limits: names the field and the limit."""
 
@@ -216,16 +220,27 @@ class ConsoleService:
         return group
 
     def jog_velocity(
-        self, caller: Caller, velocity_um_s: float, axis_name: str | None = None
+        self,
+        caller: Caller,
+        velocity_um_s: float,
+        axis_name: str | None = None,
+        since_halts: int | None = None,
     ) -> None:
+        """Jog at velocity_um_s. since_halts (a hold's renewals): the axis's halt count when the
+        hold began; a Stop or E-STOP from anyone since then ends the hold for good."""
         if abs(velocity_um_s) > MAX_JOG_SPEED_M_S * 1e6:
             raise InvalidInput(
                 "velocity_um_s", f"velocity_um_s must be within +/-{MAX_JOG_SPEED_M_S * 1e6:g} um/s"
             )
         axis = self.axis(axis_name)
+        if since_halts is not None and axis.halts != since_halts:
+            raise JogEnded("a stop ended this jog: release and press again to jog")
         self._check_state(axis, caller, "jog")
         self.lease.check(caller, "jog")
         axis.jog(velocity_um_s * 1e-6)
+
+    def halts(self, axis_name: str | None = None) -> int:
+        return self.axis(axis_name).halts
 
     def jog_stop(self, caller: Caller, axis_name: str | None = None) -> None:
         self.axis(axis_name).jog_stop()

@@ -115,6 +115,7 @@ function startContinuous(sign) {
     const d = JSON.parse(m.data);
     if (d.lease_token) keepLease(d.lease_token);
     if (d.error) say(d.error);
+    if (d.ended && hold && hold.socket === ws) abortJog();  // a stop from anyone ended it
   };
 }
 function abortJog() {

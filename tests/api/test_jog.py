@@ -102,3 +102,36 @@ def test_jog_over_the_websocket_stops_when_the_socket_closes(
     assert any(e["command"] == "jog stop" and e["client"] == CLIENT_ID for e in entries), entries
     wait_for_state(api, lambda s: s["mode"] == "holding", 3.0, "holding")
     _assert_at_rest(api)
+
+
+def test_a_stop_from_anyone_ends_a_held_jog_for_good(
+    api: httpx.Client, shared_server: Server
+) -> None:
+    """Stop always wins: the holder's renewals after another client's Stop are refused and the
+    stage stays where it halted, until the button is released and pressed again."""
+    move_and_settle(api, target_um=100.0)
+    lease = api.headers["X-Lease-Token"]
+    url = f"{shared_server.ws_url}/api/v1/ws/jog?client={CLIENT_ID}&lease={lease}"
+    with connect(url, open_timeout=10) as ws:
+        for _ in range(3):
+            ws.send(json.dumps({"velocity_um_s": VELOCITY_UM_S}))
+            assert json.loads(ws.recv(timeout=5.0)) == {"ok": True}
+            time.sleep(0.2)
+        bystander = httpx.post(f"{shared_server.base_url}/api/v1/stop", timeout=10.0)
+        assert bystander.status_code == 202  # no lease: a stop is anyone's
+        wait_for_state(api, lambda s: s["mode"] == "holding", 3.0, "holding after the stop")
+        halted = _assert_at_rest(api)
+        for _ in range(4):
+            ws.send(json.dumps({"velocity_um_s": VELOCITY_UM_S}))
+            reply = json.loads(ws.recv(timeout=5.0))
+            assert reply["ended"] is True and "a stop ended this jog" in reply["error"], reply
+            time.sleep(0.2)
+        state = get_state(api)
+        assert state["mode"] == "holding"
+        assert abs(state["position_um"] - halted) <= 0.05
+    # A new hold (a new socket) jogs again.
+    with connect(url, open_timeout=10) as ws:
+        ws.send(json.dumps({"velocity_um_s": VELOCITY_UM_S}))
+        assert json.loads(ws.recv(timeout=5.0)) == {"ok": True}
+        wait_for_state(api, lambda s: s["mode"] == "jogging", 2.0, "jogging on a new hold")
+    wait_for_state(api, lambda s: s["mode"] == "holding", 3.0, "holding after release")

@@ -115,8 +115,9 @@ def test_hold_to_jog_moves_while_held_and_stops_on_release(console: Console) -> 
     console.testid("jog-plus").hover()
     console.page.mouse.down()
     try:
-        held = samples(console, 1.5, every_ms=50)
-        console.screenshot("jogging")
+        held = samples(console, 1.0, every_ms=50)
+        console.screenshot("jogging")  # not between the last reading and the release
+        held += samples(console, 0.5, every_ms=50)
     finally:
         console.page.mouse.up()
     modes = [s["mode-readout"] for s in held]
@@ -465,13 +466,23 @@ def test_a_second_page_is_refused_until_it_takes_over_and_then_the_first_is(
         console.move_to("20")
         expect(console.testid("message")).to_contain_text(f"'{b_name}'")
         console.screenshot("taken-over")
-        # Stop is anyone's: page A may stop page B's move.
-        other.move_to("450")
-        other.wait_mode("rough", timeout_s=5.0)
-        console.testid("stop-button").click()
-        other.wait_rest()
-        # Halted and holding where it came to rest, not at the far target.
-        assert other.text("target-readout") != "450.000"
+        # Stop is anyone's: page A stops page B's hold-to-jog, and B's renewals (B still holds
+        # the button) do not start it again. A jog, because it lasts as long as it is held: a
+        # move of 0.2 s could end before a click on a busy machine reaches the console.
+        other.testid("jog-step").select_option("1")  # 10 um/s
+        other.testid("jog-plus").hover()
+        other.page.mouse.down()
+        try:
+            other.wait_mode("jogging", timeout_s=5.0)
+            console.testid("stop-button").click()
+            expect(other.testid("message")).to_contain_text("a stop ended this jog")
+            other.wait_mode("holding", timeout_s=10.0)
+            first = other.number("position-readout")
+            other.page.wait_for_timeout(600)  # three renewals' worth, the button still held
+            assert other.text("mode-readout") == "holding"
+            assert abs(other.number("position-readout") - first) <= STILL_TOL_UM
+        finally:
+            other.page.mouse.up()
         assert not other.page_errors, other.page_errors
     finally:
         context.close()

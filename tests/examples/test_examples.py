@@ -86,7 +86,9 @@ def test_the_quickstart_script_moves_and_reports(server: Server, tmp_path: Path)
     assert len(lines) == 4 and all("settled in" in line for line in lines[:3])
     assert lines[3].startswith("holding")
     assert abs(float(lines[3].split()[1]) - 100.005) <= TOLERANCE_NM * 1e-3
-    assert (EXAMPLES / "quickstart.py").read_text().count("\n") <= 12
+    source = (EXAMPLES / "quickstart.py").read_text().splitlines()
+    code = [line for line in source[1:] if line.strip()]  # after the docstring, not blank
+    assert len(code) <= 10, code
 
 
 def test_the_curl_example_moves_and_downloads_the_run(server: Server, tmp_path: Path) -> None:

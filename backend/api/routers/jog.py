@@ -10,7 +10,7 @@ from backend.api.errors import responses
 from backend.api.schemas import JogVelocity, Status
 from backend.api.wsinput import receive_json
 from backend.runtime.lease import Caller
-from backend.runtime.service import InvalidInput, Refused
+from backend.runtime.service import InvalidInput, JogEnded, Refused
 
 router = APIRouter(tags=["jog"])
 
@@ -48,9 +48,10 @@ async def jog_socket(websocket: WebSocket) -> None:
     """Hold-to-jog: send {"velocity_um_s": v} at least every 0.5 s; the jog stops when the
     messages stop or the socket closes. {"command": "stop"} and {"command": "estop"} work for
     anyone, lease or not. Replies {"ok": true} (with "lease_token" when the lease was taken)
-    or {"error": "..."}. Query: token (the console's), lease (the lease token), client (a
-    display name), axis (the axis it jogs: the first by default; also at
-    /api/v1/axes/{axis}/ws/jog). Binary, oversized or malformed frames close the socket with
+    or {"error": "..."}; a Stop or E-STOP from anyone ends the hold, and later renewals on the
+    socket are refused with {"error": ..., "ended": true}. Query: token (the console's), lease
+    (the lease token), client (a display name), axis (the axis it jogs: the first by default;
+    also at /api/v1/axes/{axis}/ws/jog). Binary, oversized or malformed frames close the socket with
     1003, 1009 or 1007 and the reason."""
     service = websocket.app.state.console
     params = websocket.query_params
@@ -66,6 +67,7 @@ async def jog_socket(websocket: WebSocket) -> None:
     name, _ = client_name(params.get("client"), f"ws@{peer}")
     granted: list[str] = []
     caller = Caller(name, params.get("lease") or None, granted.append)
+    halts: int | None = None  # the axis's stop count when this hold began
     await websocket.accept()
     try:
         while True:
@@ -83,7 +85,12 @@ async def jog_socket(websocket: WebSocket) -> None:
                 continue
             try:
                 body = JogVelocity.model_validate(data)
-                service.jog_velocity(caller, body.velocity_um_s, axis)
+                if halts is None:
+                    halts = service.halts(axis)
+                service.jog_velocity(caller, body.velocity_um_s, axis, since_halts=halts)
+            except JogEnded as exc:
+                await websocket.send_json({"error": str(exc), "ended": True})
+                continue
             except (ValidationError, InvalidInput, Refused) as exc:
                 await websocket.send_json({"error": str(exc)})
                 continue
