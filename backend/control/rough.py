@@ -21,7 +21,11 @@ from backend.control.profile import Profile, QuinticProfile, RampProfile, Triple
 
 BREAKAWAY, TRACKING = 0, 1
 HOLD_TICKS = 3  # predictions that keep this tick's drive: the plan's normal transport delay
-BLIND_THRUST_FRACTION = 0.8  # of kinetic friction: the most a blind breakaway prediction pushes
+# Predictions this far ahead follow the reference; beyond, the thrust goes to zero and the table
+# coasts to rest on friction. A table driven blind along its reference for tens of ms runs on
+# wherever the model is wrong (one ran out of the sensor's range on a busy VM); one coasting
+# cannot run away, and the console plans the move again from where it is when it is back.
+BLIND_TRACK_TICKS = 15
 # A table that has not broken away at this multiple of the static friction it was expected to
 # have is stuck (a jammed guide, a crash into something): the supervisor faults on it. Expected
 # means the larger of the model's and the learned value: the learned one can dip after a stop
@@ -197,19 +201,27 @@ class RoughMove:
 
     def resync(self, current_a: float) -> None:
         """After ticks whose drive the board played from a plan, not from this law: the coil
-        forcing starts again from the current measured now."""
-        steady = current_a * self._model.resistance_ohm
+        forcing starts again from the current measured now. Breaking away, the thrust ramp
+        counts only what the table was given: the plan played blind pushed nothing, and a
+        ramp that ran on through the gap called a table that never felt it stuck."""
+        m = self._model
+        steady = current_a * m.resistance_ohm
         self._forcing.reset(steady)
         self._ivsc.resync(current_a)
+        if self._phase == BREAKAWAY:
+            applied = self._dir * current_a * m.force_constant_n_per_a
+            start = self._tune.breakaway_margin * self._static_n
+            self._force_n = max(start, min(self._force_n, applied))
 
     def predict(self, out: Any, count: int, current_a: float, velocity_m_s: float) -> None:
         """out[1:count]: the drive of the coming ticks had their readings not come (a board
         on its own clock plays them while the console is late). The first HOLD_TICKS keep this
         tick's drive (a plan reaches the board a tick or so after its reading, normally); then
         a servo on the coil model takes the current to the one the reference needs (its mass
-        times acceleration plus damping and friction; while breaking away, a thrust below
-        kinetic friction). Open loop in position but bounded in force: a feedback correction
-        replayed blind for tens of ms would throw the table (it did, by hundreds of um)."""
+        times acceleration plus damping and the friction learned), and from BLIND_TRACK_TICKS
+        on, or while breaking away, to zero. Open loop in position but
+        bounded in force: a feedback correction replayed blind for tens of ms would throw the
+        table (it did, by hundreds of um)."""
         m = self._model
         limit = m.vcm_voltage_limit_v
         u0 = float(out[0])
@@ -232,19 +244,29 @@ class RoughMove:
         tracking = self._phase == TRACKING
         prof = self._profile
         used_t = self._t - dt  # the sample the last update drove on
+        coast = m.coulomb_friction_n / m.total_mass_kg * dt  # speed friction takes per tick
+        # The friction fed forward blind is the one learned on this table, not the model's:
+        # 30 % less friction than the model, fed the model's, gains 16 mm/s in 20 ms.
+        friction_scale = self._static_n / m.static_friction_n
         for k in range(hold, count):
-            if tracking:
+            if k >= BLIND_TRACK_TICKS:
+                speed = (
+                    speed - coast if speed > coast else (speed + coast if speed < -coast else 0.0)
+                )
+                force = 0.0
+            elif tracking:
                 prof.sample(used_t + k * dt)
                 speed = prof.v
                 force = m.total_mass_kg * prof.a + m.damping_ns_per_m * prof.v
                 if abs(prof.v) > 0.2 * m.stribeck_velocity_m_per_s:
-                    force += (1.0 if prof.v > 0.0 else -1.0) * m.stribeck(abs(prof.v))
+                    friction = friction_scale * m.stribeck(abs(prof.v))
+                    force += friction if prof.v > 0.0 else -friction
             else:
-                # Breaking away, the thrust played blind stays below kinetic friction: a table
-                # that breaks away meanwhile must stop by itself, not run on at the breakaway
-                # thrust (it ran 250 um in a 30 ms stall).
-                kinetic = self._static_n * m.coulomb_friction_n / m.static_friction_n
-                force = self._dir * min(self._force_n, BLIND_THRUST_FRACTION * kinetic)
+                # Breaking away, nothing is pushed blind: a table that breaks away meanwhile
+                # must stop by itself. At the breakaway thrust it ran 250 um in a 30 ms stall;
+                # at 0.8 of the kinetic friction expected, on a table with 30 % less friction
+                # than the model, 330 um in a 45 ms one.
+                force = 0.0
             wanted = force / kv
             v = r * wanted + km * speed + l_h * (wanted - current) / tau
             v = min(max(v, -limit), limit)

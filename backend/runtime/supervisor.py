@@ -24,9 +24,13 @@ STALE_DEPTH_TICKS = 3
 STALE_SHARE = 0.35
 STALE_WINDOW_S = 0.2
 # An exchange that brings several readings means the console was late; now and then is what the
-# horizon is for, several exchanges in a row mean it cannot keep up at all.
+# horizon is for, many exchanges in a row mean it cannot keep up at all. Three in a row (of at
+# most 14 readings each) faulted about once in ten minutes of a busy 2-core VM; a plan played
+# blind for longer than 15 ms coasts the table to rest (backend.control.rough.BLIND_TRACK_TICKS),
+# so a run of late exchanges is no danger, and a console that is always late trips the
+# stale-commands check above first.
 LATE_BATCH = 5
-LATE_STREAK = 3
+LATE_STREAK = 10
 
 
 class Supervisor:

@@ -185,3 +185,32 @@ def test_a_stop_in_a_slow_jogs_stick_slip_halts_the_table_where_it_is(
     assert max(positions) - at_stop < 2.0e-6, f"ran {(max(positions) - at_stop) * 1e6:.2f} um on"
     assert run.servo.mode == Mode.HOLDING
     assert abs(positions[-1] - at_stop) < 0.1e-6
+
+
+@pytest.mark.parametrize("gap_at_ms", [60, 100, 150, 250])
+def test_a_host_silent_mid_move_on_a_table_the_model_gets_wrong_does_not_throw_it(
+    gap_at_ms: int,
+) -> None:
+    """45 ms without the console (inside the 50 ms horizon), anywhere in a 50 -> 450 um move, on
+    a table with 30 % less friction than the model: the board plays the plan, and the plan must
+    not throw the table. It did: the blind breakaway thrust and the model's friction fed forward
+    ran it out of the sensor's range at up to 41 mm/s, 3 gaps in 5. Now the blind drive coasts
+    the table to rest beyond 15 ms and the move settles when the console is back."""
+    run = BoardRun(start_m=50e-6, seed=1)
+    run.board.sim.scale_friction(0.7)
+    run.settle(50e-6)
+    run.ticks(100)
+    silent = range(run.tick + gap_at_ms, run.tick + gap_at_ms + 45)
+    run.late = lambda tick: tick in silent
+    move_id = run.move(450e-6)
+    positions = []
+    for _ in range(gap_at_ms + 50):
+        run.ticks(1)
+        positions.append(run.board.sim.true_position_m)
+    in_gap = positions[gap_at_ms : gap_at_ms + 45]
+    assert max(in_gap) - in_gap[0] < 150e-6, f"ran {(max(in_gap) - in_gap[0]) * 1e6:.0f} um blind"
+    speed_at_end = (in_gap[-1] - in_gap[-6]) / 5e-3
+    assert abs(speed_at_end) < 1e-3, f"still moving at {speed_at_end * 1e3:.1f} mm/s"
+    run.until(lambda _s: run.ended(move_id) is not None, 3.0, "the move ended")
+    ended = run.ended(move_id)
+    assert ended is not None and ended.status == "settled", (ended, run.servo.fault)
