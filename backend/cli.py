@@ -79,6 +79,16 @@ class _UsageError(Exception):
     """Bad input found after parsing (a plant file, a value): exit status 2, one line."""
 
 
+def _non_negative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r}: must be 0 or more (0: no limit)")
+    return value
+
+
 def _load_plant(path: str | None) -> Any:
     from backend.hardware.sim_stage import PlantError, load_plant
 
@@ -189,6 +199,7 @@ def _serve(args: argparse.Namespace) -> int:
     from backend.api.wsinput import MAX_FRAME_BYTES
     from backend.runtime.console_config import AxisSpec, ConfigError, load_console_config
     from backend.runtime.loopproc import LoopStartError
+    from backend.runtime.recorder import Retention
     from backend.runtime.service import ConsoleService
 
     token = args.token or os.environ.get("PIEZO_CONSOLE_TOKEN") or None
@@ -244,6 +255,10 @@ def _serve(args: argparse.Namespace) -> int:
         axes,
         data_dir,
         rt_priority=args.rt_priority or None,
+        retention=Retention(
+            max_bytes=round(args.keep_mb * 1e6) if args.keep_mb else None,
+            max_age_s=args.keep_days * 86_400.0 if args.keep_days else None,
+        ),
     )
     try:
         service.start()
@@ -342,6 +357,32 @@ def _bench_device(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_store(args: argparse.Namespace) -> int:
+    from backend.benchmarks.store import format_table, run_bench
+
+    if not 1 <= args.axes <= 8:
+        raise _UsageError("--axes must be 1..8")
+    if not 1_000 <= args.moves <= 10_000_000:
+        raise _UsageError("--moves must be 1000..10000000")
+    if not 0.01 <= args.telemetry_gb <= 100:
+        raise _UsageError("--telemetry-gb must be 0.01..100")
+    result = run_bench(args.axes, args.moves, args.telemetry_gb)
+    _print_json_or_table(result, args.json, format_table(result))
+    return 0
+
+
+def _bench_soak(args: argparse.Namespace) -> int:
+    from backend.benchmarks.soak import format_table, run_bench
+
+    if not 0.5 <= args.minutes <= 1440:
+        raise _UsageError("--minutes must be 0.5..1440")
+    if not 0 <= args.clients <= 200:
+        raise _UsageError("--clients must be 0..200")
+    result = run_bench(args.minutes, args.clients)
+    _print_json_or_table(result, args.json, format_table(result))
+    return 0
+
+
 def _bench_realtime(args: argparse.Namespace) -> int:
     from backend.benchmarks.realtime import format_table, run_bench
 
@@ -407,6 +448,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--data-dir",
         help="recorded runs and the audit log (default: PIEZO_CONSOLE_DATA, else the user's "
         "data directory, e.g. ~/.local/share/piezo-console)",
+    )
+    serve.add_argument(
+        "--keep-mb",
+        type=_non_negative,
+        default=0.0,
+        metavar="MB",
+        help="MB of recorded telemetry kept, oldest runs dropped first (default 0: no limit; "
+        "the index of runs and moves and the audit log are always kept)",
+    )
+    serve.add_argument(
+        "--keep-days",
+        type=_non_negative,
+        default=0.0,
+        metavar="DAYS",
+        help="days a run's telemetry is kept (default 0: no limit)",
     )
     serve.add_argument(
         "--token", help="bearer token every request but /health needs (or PIEZO_CONSOLE_TOKEN)"
@@ -507,6 +563,30 @@ def build_parser() -> argparse.ArgumentParser:
         help="each board's command horizon, ms (default: the link's, 50 over TCP)",
     )
     b_rt.set_defaults(run=_bench_realtime)
+
+    b_st = bench_sub.add_parser(
+        "store", help="the recorder's store: bytes per hour, write rate, query times, retention"
+    )
+    b_st.add_argument("--json", action="store_true", help="print one JSON object")
+    b_st.add_argument("--axes", type=int, default=3, help="axes writing at once (default 3)")
+    b_st.add_argument(
+        "--moves", type=int, default=100_000, help="finished moves in the index (default 100000)"
+    )
+    b_st.add_argument(
+        "--telemetry-gb",
+        type=float,
+        default=1.0,
+        help="GB of recorded telemetry generated for the queries and retention (default 1)",
+    )
+    b_st.set_defaults(run=_bench_store)
+
+    b_soak = bench_sub.add_parser(
+        "soak", help="a long run with the recorder on: memory, the store's consistency, SIGKILL"
+    )
+    b_soak.add_argument("--json", action="store_true", help="print one JSON object")
+    b_soak.add_argument("--minutes", type=float, default=10.0, help="run length (default 10)")
+    b_soak.add_argument("--clients", type=int, default=20, help="WebSocket clients (default 20)")
+    b_soak.set_defaults(run=_bench_soak)
 
     emu = sub.add_parser("emulator", help="serve the simulator as a controller board (TCP/pty)")
     emu.add_argument("--port", type=int, default=7700, help="TCP port (default 7700; 0: any)")

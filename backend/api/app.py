@@ -22,6 +22,7 @@ from backend.api.errors import responses
 from backend.api.hub import TelemetryHub
 from backend.api.limits import InputLimits
 from backend.api.routers import (
+    audit,
     axes,
     config,
     health,
@@ -163,6 +164,7 @@ def create_app(settings: Settings, service: ConsoleService) -> FastAPI:
         moves.coordinated,
         motion.estop_router,
         runs.files,
+        audit.router,
         lease.router,
         telemetry_router.router,
     )

@@ -105,6 +105,19 @@ class ConfigPatch(BaseModel):
     move_timeout_s: float | None = Field(None, ge=0.5, le=120.0)
     following_error_um: float | None = Field(None, ge=1.0, le=500.0)
     controller: Literal["hybrid", "paper", "pid"] | None = None
+    retention_max_mb: float | None = Field(
+        None,
+        ge=0.0,
+        le=1e7,
+        description="MB of recorded telemetry kept, oldest runs dropped first; 0: no limit."
+        " Console-wide",
+    )
+    retention_max_days: float | None = Field(
+        None,
+        ge=0.0,
+        le=36_500.0,
+        description="days a run's telemetry is kept; 0: no limit. Console-wide",
+    )
 
 
 class ConfigView(BaseModel):
@@ -116,6 +129,8 @@ class ConfigView(BaseModel):
     controller: str
     sensor_min_um: float
     sensor_max_um: float
+    retention_max_mb: float | None = Field(description="MB of telemetry kept (null: no limit)")
+    retention_max_days: float | None = Field(description="days telemetry is kept (null: no limit)")
 
 
 class FaultRequest(BaseModel):
@@ -130,6 +145,9 @@ class Status(BaseModel):
 class Health(Status):
     data_dir: str | None = Field(
         None, description="where runs and the audit log are kept (to callers who may read)"
+    )
+    telemetry_mb: float | None = Field(
+        None, description="MB of recorded telemetry on disk (to callers who may read)"
     )
 
 
@@ -202,8 +220,19 @@ class RunInfo(BaseModel):
     model_config = ConfigDict(extra="allow")
     run_id: str
     status: Literal["recording", "complete", "interrupted"]
-    bytes: int = Field(description="size of its telemetry.csv, bytes")
+    bytes: int = Field(description="size of its telemetry on disk, bytes (0 once dropped)")
+    dropped_wall: float | None = Field(
+        None, description="when retention removed its telemetry, s since the epoch"
+    )
     samples: int = Field(description="1 kHz samples written")
+
+
+class AuditEntry(BaseModel):
+    model_config = ConfigDict(extra="allow")  # the command's details: axis, target_um, ...
+    time: float = Field(description="when, s since the epoch")
+    client: str = Field(description="who: the client's name (X-Client-Id), or server")
+    command: str
+    result: str = Field(description="accepted, ok, or refused: and why")
 
 
 class PastMove(BaseModel):

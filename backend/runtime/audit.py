@@ -9,6 +9,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+FILENAME = "audit.jsonl"  # in the data directory
+
 
 class AuditLog:
     def __init__(self, path: Path) -> None:

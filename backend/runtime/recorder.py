@@ -3,32 +3,27 @@ of finished moves."""
 
 from __future__ import annotations
 
-import json
 import math
 import queue
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from backend.records import TELEMETRY, TELEMETRY_NAMES, Mode
+from backend.records import Mode
+from backend.runtime import audit, runfiles
 from backend.runtime.axis import MoveRecord
 from backend.runtime.metrics import move_metrics
-from backend.runtime.store import MoveQuery, RunQuery, Store
+from backend.runtime.store import AuditQuery, MoveQuery, RunQuery, Store
 from backend.runtime.telemetry import TelemetryRing
 
-COLUMNS = ("seq", *TELEMETRY_NAMES)
 ACTIVE = {m.code for m in Mode if m.moving}
 TAIL_SAMPLES = 1000
 PERIOD_S = 0.2
-
-
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=2), encoding="utf-8")
-    tmp.replace(path)
+RETENTION_PERIOD_S = 5.0
 
 
 class _Stream:
@@ -41,7 +36,7 @@ class _Stream:
         self.ring = ring
         self.next_seq = ring.next_seq
         self.run: dict[str, Any] | None = None
-        self.file: Any = None
+        self.journal: runfiles.Journal | None = None
         self.rest = 0
         self.tolerance_m = 10e-9
 
@@ -95,54 +90,61 @@ class _Stream:
             "ended_wall": None,
             "samples": 0,
         }
-        _write_json(folder / "meta.json", self.run)
         self.recorder.store.run_started(self.run)
-        self.file = (folder / "telemetry.csv").open("a", encoding="utf-8", newline="")
-        self.file.write(",".join(COLUMNS) + "\n")
+        self.journal = runfiles.Journal(folder)
         self.rest = 0
 
     def _write(self, cols: dict[str, np.ndarray], start: int, end: int) -> None:
-        if self.file is None or end <= start:
+        if self.journal is None or end <= start:
             return
-        rows = []
-        for i in range(start, end):
-            fields = [str(int(cols["seq"][i]))]
-            for column in TELEMETRY:
-                if column.name == "mode":
-                    fields.append(Mode.from_code(int(cols["mode"][i])).value)
-                else:
-                    fields.append(f"{cols[column.name][i]:.{column.decimals}f}")
-            rows.append(",".join(fields) + "\n")
-        self.file.write("".join(rows))
-        self.file.flush()
+        self.journal.append(cols, start, end)
         assert self.run is not None
         self.run["samples"] += end - start
 
     def end(self) -> None:
         if self.run is None:
             return
-        if self.file is not None:
-            self.file.close()
-            self.file = None
+        folder = self.recorder.runs_dir / self.run["run_id"]
+        if self.journal is not None:
+            self.journal.close()
+            self.journal = None
+            runfiles.seal(folder)
+        self.recorder.store.run_sealed(self.run["run_id"], runfiles.size_bytes(folder))
         self.run["ended_wall"] = time.time()
-        _write_json(self.recorder.runs_dir / self.run["run_id"] / "meta.json", self.run)
         self.recorder.store.run_ended(
             self.run["run_id"], self.run["ended_wall"], self.run["samples"]
         )
         self.run = None
 
 
+@dataclass(frozen=True, slots=True)
+class Retention:
+    """How much recorded telemetry is kept: None, no limit."""
+
+    max_bytes: int | None = None
+    max_age_s: float | None = None
+
+
 class Recorder:
     """Every motion of every axis at 1 kHz into the data directory, and the metrics of finished
     moves. Runs in its own thread, a few times a second: it copies new samples out of each
     axis's ring and appends them to that axis's open run, flushed each pass, so a crash loses
-    well under a second. Each run has a folder (meta.json, telemetry.csv) and a row in the
-    index (backend.runtime.store), as has every finished move with its metrics."""
+    well under a second. Each run has a folder with its telemetry (backend.runtime.runfiles)
+    and a row in the index (backend.runtime.store), as has every finished move with its
+    metrics. Runs a crash left unsealed are sealed when the recorder is made."""
 
-    def __init__(self, data_dir: Path) -> None:
+    def __init__(self, data_dir: Path, retention: Retention | None = None) -> None:
         self.runs_dir = data_dir / "runs"
         self.runs_dir.mkdir(parents=True, exist_ok=True)
+        self.audit_path = data_dir / audit.FILENAME
         self.store = Store(data_dir)
+        self.retention = retention or Retention()
+        self._retention_due = 0.0
+        self.dropped_runs = 0
+        for run in self.store.kept_runs():  # sealed now if a crash left it open; sized once
+            folder = self.runs_dir / run["run_id"]
+            if runfiles.seal(folder) or not run["bytes"]:
+                self.store.run_sealed(run["run_id"], runfiles.size_bytes(folder))
         self._streams: dict[str, _Stream] = {}
         self._finished: queue.SimpleQueue[MoveRecord] = queue.SimpleQueue()
         self._stop = threading.Event()
@@ -177,9 +179,21 @@ class Recorder:
         they are (with the samples written so far), "complete", or "interrupted"."""
         runs = self.store.runs(query or RunQuery())
         for run in runs:
-            csv = self.runs_dir / run["run_id"] / "telemetry.csv"
-            run["bytes"] = csv.stat().st_size if csv.exists() else 0
+            if run["status"] == "recording":  # sized when sealed; until then, as it grows
+                run["bytes"] = runfiles.size_bytes(self.runs_dir / run["run_id"])
         return runs
+
+    def audit(self, query: AuditQuery | None = None) -> list[dict[str, Any]]:
+        """Audit entries, oldest first (indexed a few times a second from the log)."""
+        return self.store.audit(query or AuditQuery())
+
+    def telemetry_bytes(self) -> int:
+        """Bytes of telemetry kept on disk (runs recording included)."""
+        kept = self.store.telemetry_bytes()
+        for stream in self._streams.values():
+            if stream.run is not None:
+                kept += runfiles.size_bytes(self.runs_dir / stream.run["run_id"])
+        return kept
 
     def moves(self, query: MoveQuery | None = None) -> list[dict[str, Any]]:
         """Finished moves with their metrics, oldest first."""
@@ -194,15 +208,47 @@ class Recorder:
             self._pass()
 
     def _pass(self) -> None:
-        for stream in self._streams.values():
-            stream.step()
-        while True:
-            try:
-                move = self._finished.get_nowait()
-            except queue.Empty:
-                break
-            self._metrics(move)
-            self.store.move_finished(move.as_dict(), move.received_wall)
+        with self.store.batch():  # one commit per pass
+            for stream in self._streams.values():
+                stream.step()
+            self.store.import_audit(self.audit_path)
+            while True:
+                try:
+                    move = self._finished.get_nowait()
+                except queue.Empty:
+                    break
+                self._metrics(move)
+                self.store.move_finished(move.as_dict(), move.received_wall)
+        now = time.monotonic()
+        if now >= self._retention_due:
+            self._retention_due = now + RETENTION_PERIOD_S
+            self.apply_retention()
+
+    def set_retention(self, retention: Retention) -> None:
+        self.retention = retention
+        self._retention_due = 0.0  # at the next pass
+
+    def apply_retention(self) -> list[str]:
+        """The oldest finished runs' telemetry removed until what is kept is within the size
+        limit and none is older than the age limit; their rows in the index, their moves and
+        the audit log stay. Returns the runs dropped."""
+        limit = self.retention
+        if limit.max_bytes is None and limit.max_age_s is None:
+            return []
+        kept = self.store.telemetry_bytes()
+        oldest_kept = time.time() - (limit.max_age_s if limit.max_age_s is not None else math.inf)
+        dropped = []
+        for run in self.store.kept_runs():
+            too_big = limit.max_bytes is not None and kept > limit.max_bytes
+            too_old = (run["ended_wall"] or run["started_wall"]) < oldest_kept
+            if not (too_big or too_old):
+                break  # oldest first: the rest are newer and fit
+            runfiles.remove(self.runs_dir / run["run_id"])
+            self.store.run_dropped(run["run_id"], time.time())
+            kept -= run["bytes"]
+            dropped.append(run["run_id"])
+        self.dropped_runs += len(dropped)
+        return dropped
 
     def _metrics(self, move: MoveRecord) -> None:
         stream = self._streams.get(move.axis)

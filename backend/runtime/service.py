@@ -17,14 +17,15 @@ from typing import Any
 import numpy as np
 
 from backend.control.tunings import CONTROLLER_NAMES
+from backend.runtime import audit
 from backend.runtime.audit import AuditLog
 from backend.runtime.axis import Axis, MoveGroup, MoveRecord, MoveRegistry, NoAnswer
 from backend.runtime.console_config import AxisSpec
 from backend.runtime.lease import Caller, ControlLease, Refused
 from backend.runtime.loopproc import LoopStartError
-from backend.runtime.recorder import Recorder
+from backend.runtime.recorder import Recorder, Retention
 from backend.runtime.servo import um
-from backend.runtime.store import MoveQuery, RunQuery
+from backend.runtime.store import AuditQuery, MoveQuery, RunQuery
 from backend.runtime.worker import Ready
 
 MAX_JOG_SPEED_M_S = 5e-3
@@ -53,12 +54,18 @@ class InvalidInput(ValueError):  # noqa: N818 - an HTTP 422, named as users see 
 
 
 class ConsoleService:
-    def __init__(self, axes: list[AxisSpec], data_dir: Path, rt_priority: int | None = 50) -> None:
+    def __init__(
+        self,
+        axes: list[AxisSpec],
+        data_dir: Path,
+        rt_priority: int | None = 50,
+        retention: Retention | None = None,
+    ) -> None:
         self.data_dir = data_dir
-        self.audit = AuditLog(data_dir / "audit.jsonl")
+        self.audit = AuditLog(data_dir / audit.FILENAME)
         self.axes: dict[str, Axis] = {}
         first = axes[0]
-        self.recorder = Recorder(data_dir)
+        self.recorder = Recorder(data_dir, retention)
         for spec in axes:
             self.axes[spec.name] = Axis(
                 spec.name,
@@ -320,13 +327,31 @@ class ConsoleService:
             self.audit.record(caller.name, "config", f"refused: {answer.reason}", changes=changes)
             raise Refused(str(answer.reason))
         self.recorder.set_tolerance(axis.name, new.tolerance_m)
+        self._retain(changes)
         self.audit.record(caller.name, "config", "ok", axis=axis.name, changes=changes)
         return self.config(axis.name)
+
+    def _retain(self, changes: dict[str, Any]) -> None:
+        """The retention limits in changes (0: no limit), applied at the recorder's next pass."""
+        keep = self.recorder.retention
+        if "retention_max_mb" in changes:
+            mb = changes["retention_max_mb"]
+            keep = replace(keep, max_bytes=round(mb * 1e6) if mb > 0 else None)
+        if "retention_max_days" in changes:
+            days = changes["retention_max_days"]
+            keep = replace(keep, max_age_s=days * 86_400.0 if days > 0 else None)
+        self.recorder.set_retention(keep)
+
+    def telemetry_mb(self) -> float:
+        return round(self.recorder.telemetry_bytes() / 1e6, 3)
 
     def config(self, axis_name: str | None = None) -> dict[str, Any]:
         axis = self.axis(axis_name)
         c = axis.config
+        keep = self.recorder.retention
         return {
+            "retention_max_mb": None if keep.max_bytes is None else keep.max_bytes / 1e6,
+            "retention_max_days": None if keep.max_age_s is None else keep.max_age_s / 86_400.0,
             "soft_min_um": um(c.soft_min_m),
             "soft_max_um": um(c.soft_max_m),
             "tolerance_nm": round(c.tolerance_m * 1e9, 6),
@@ -402,6 +427,9 @@ class ConsoleService:
 
     def past_moves(self, query: MoveQuery | None = None) -> list[dict[str, Any]]:
         return self.recorder.moves(query)
+
+    def audit_entries(self, query: AuditQuery | None = None) -> list[dict[str, Any]]:
+        return self.recorder.audit(query)
 
     def move_record(self, move_id: str, axis_name: str | None = None) -> MoveRecord | None:
         if axis_name is not None:

@@ -12,14 +12,18 @@ an SQLite database, one file in the data directory (`console.sqlite3`), so that 
   "interrupted", and runs recorded before the index existed (a folder with meta.json) are
   indexed once, with nothing lost.
 
-The 1 kHz telemetry stays in each run's folder (telemetry.csv); the index points to it.
+The 1 kHz telemetry stays in each run's folder (backend.runtime.runfiles); the index keeps its
+size, and when retention dropped it. The audit log stays a file of JSON lines, written at each
+command; the recorder's thread indexes its new lines a few times a second.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sqlite3
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -56,9 +60,31 @@ MIGRATIONS = (
     CREATE INDEX moves_target ON moves (target_um);
     CREATE INDEX moves_settle ON moves (settle_s);
     """,
+    # 2: the audit log indexed, the telemetry's size per run, and what retention dropped.
+    """
+    ALTER TABLE runs ADD COLUMN bytes INTEGER NOT NULL DEFAULT 0;
+    ALTER TABLE runs ADD COLUMN dropped_wall REAL;
+    CREATE TABLE audit (
+        id INTEGER PRIMARY KEY,
+        time REAL NOT NULL,
+        client TEXT NOT NULL,
+        command TEXT NOT NULL,
+        result TEXT NOT NULL,
+        details TEXT
+    );
+    CREATE INDEX audit_time ON audit (time);
+    CREATE TABLE imported (source TEXT PRIMARY KEY, offset INTEGER NOT NULL);
+    DROP INDEX moves_received;
+    CREATE INDEX moves_order ON moves (received_wall, move_id);
+    DROP INDEX runs_started;
+    CREATE INDEX runs_order ON runs (started_wall, run_id);
+    """,
 )
+AUDIT_FIELDS = ("time", "client", "command", "result")
 VERSION = len(MIGRATIONS)
-MAX_PAGE = 10_000
+# The most rows one query returns: a page of 1,000 moves is read in about 25 ms on a 2-core VM,
+# one of 10,000 took 230 ms (decoding rows into Python, not finding them); ask for more pages.
+MAX_PAGE = 1000
 
 
 class StoreError(RuntimeError):
@@ -89,11 +115,21 @@ class MoveQuery:
     offset: int = 0
 
 
+@dataclass(frozen=True, slots=True)
+class AuditQuery:
+    client: str | None = None
+    command: str | None = None
+    since_wall: float | None = None
+    until_wall: float | None = None
+    limit: int = 100
+    offset: int = 0
+
+
 class Store:
     def __init__(self, data_dir: Path) -> None:
         self.path = data_dir / FILENAME
         self._local = threading.local()
-        self._write_lock = threading.Lock()
+        self._write_lock = threading.RLock()
         db = self._db()
         try:
             db.execute("PRAGMA journal_mode=WAL")
@@ -135,6 +171,23 @@ class Store:
     def _write(self, sql: str, params: tuple[Any, ...] | dict[str, Any] = ()) -> None:
         with self._write_lock:
             self._db().execute(sql, params)
+
+    @contextlib.contextmanager
+    def batch(self) -> Iterator[None]:
+        """The writes inside, in one transaction: one commit for a recorder pass, not one per
+        row. Rolled back, and the error raised, if one fails."""
+        with self._write_lock:
+            db = self._db()
+            if db.in_transaction:  # already inside a batch of this thread
+                yield
+                return
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                yield
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+            db.execute("COMMIT")
 
     # --- runs --------------------------------------------------------------------------------
     def _close_interrupted(self) -> int:
@@ -202,7 +255,7 @@ class Store:
             ("started_wall < ?", q.until_wall),
         )
         rows = self._db().execute(
-            f"SELECT * FROM runs {where} ORDER BY started_wall, run_id LIMIT ? OFFSET ?",
+            _page("runs", where, "started_wall, run_id"),
             (*params, min(q.limit, MAX_PAGE), q.offset),
         )
         return [dict(row) for row in rows]
@@ -241,7 +294,7 @@ class Store:
             ("settle_s <= ?", q.settle_max_s),
         )
         rows = self._db().execute(
-            f"SELECT * FROM moves {where} ORDER BY received_wall, move_id LIMIT ? OFFSET ?",
+            _page("moves", where, "received_wall, move_id"),
             (*params, min(q.limit, MAX_PAGE), q.offset),
         )
         out = []
@@ -249,6 +302,85 @@ class Store:
             item = dict(row)
             text = item.pop("metrics")
             item["metrics"] = json.loads(text) if text else None
+            out.append(item)
+        return out
+
+    def run_sealed(self, run_id: str, size: int) -> None:
+        self._write("UPDATE runs SET bytes = ? WHERE run_id = ?", (size, run_id))
+
+    def kept_runs(self) -> list[dict[str, Any]]:
+        """Runs whose telemetry is still on disk and no longer recording, oldest first."""
+        rows = self._db().execute(
+            "SELECT run_id, started_wall, ended_wall, bytes FROM runs WHERE dropped_wall IS NULL"
+            " AND status != 'recording' ORDER BY started_wall, run_id"
+        )
+        return [dict(row) for row in rows]
+
+    def telemetry_bytes(self) -> int:
+        row = self._db().execute("SELECT sum(bytes) FROM runs WHERE dropped_wall IS NULL")
+        return int(row.fetchone()[0] or 0)
+
+    def run_dropped(self, run_id: str, when_wall: float) -> None:
+        self._write(
+            "UPDATE runs SET dropped_wall = ?, bytes = 0 WHERE run_id = ?", (when_wall, run_id)
+        )
+
+    # --- the audit log -----------------------------------------------------------------------
+    def import_audit(self, path: Path) -> int:
+        """The audit log's new whole lines (JSON, one entry each) indexed, from where the last
+        import ended; the file stays the log, the index is for asking. Returns the entries."""
+        db = self._db()
+        source = str(path.name)
+        row = db.execute("SELECT offset FROM imported WHERE source = ?", (source,)).fetchone()
+        offset = int(row[0]) if row else 0
+        try:
+            with path.open("rb") as f:
+                size = f.seek(0, 2)
+                if size < offset:  # a new file under the old name
+                    offset = 0
+                f.seek(offset)
+                data = f.read(size - offset)
+        except FileNotFoundError:
+            return 0
+        end = data.rfind(b"\n") + 1
+        if end == 0:
+            return 0
+        rows = []
+        for line in data[:end].splitlines():
+            try:
+                entry = json.loads(line)
+                core = tuple(entry.pop(k) for k in AUDIT_FIELDS)
+            except (ValueError, KeyError, AttributeError):
+                continue  # a line this version cannot read stays in the file
+            rows.append((*core, json.dumps(entry) if entry else None))
+        with self.batch():
+            db.executemany(
+                "INSERT INTO audit (time, client, command, result, details) VALUES (?, ?, ?, ?, ?)",
+                rows,
+            )
+            db.execute(
+                "INSERT OR REPLACE INTO imported (source, offset) VALUES (?, ?)",
+                (source, offset + end),
+            )
+        return len(rows)
+
+    def audit(self, q: AuditQuery) -> list[dict[str, Any]]:
+        where, params = _where(
+            ("client = ?", q.client),
+            ("command = ?", q.command),
+            ("time >= ?", q.since_wall),
+            ("time < ?", q.until_wall),
+        )
+        rows = self._db().execute(
+            f"SELECT * FROM audit {where} ORDER BY time, id LIMIT ? OFFSET ?",
+            (*params, min(q.limit, MAX_PAGE), q.offset),
+        )
+        out = []
+        for row in rows:
+            item = dict(row)
+            details = item.pop("details")
+            item.update(json.loads(details) if details else {})
+            item.pop("id")
             out.append(item)
         return out
 
@@ -266,6 +398,15 @@ def _where(*conditions: tuple[str, Any]) -> tuple[str, tuple[Any, ...]]:
     if not used:
         return "", ()
     return "WHERE " + " AND ".join(sql for sql, _ in used), tuple(v for _, v in used)
+
+
+def _page(table: str, where: str, order: str) -> str:
+    """One page of the rows where asks for, in order: the page is found on the (order) index
+    alone and only its rows are read, so a deep offset does not read every row before it."""
+    return (
+        f"SELECT * FROM {table} WHERE rowid IN (SELECT rowid FROM {table} {where}"
+        f" ORDER BY {order} LIMIT ? OFFSET ?) ORDER BY {order}"
+    )
 
 
 def _statements(script: str) -> list[str]:

@@ -5,15 +5,17 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import httpx
+import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from backend.benchmarks.harness import Process, cli
+from backend.runtime.store import RunQuery, Store
 from tests.api.conftest import Server, get_state, move, wait_for_move
 
 COLUMNS = {"t_s", "target_um", "position_um", "vcm_voltage_v", "pzt_voltage_v", "mode"}
@@ -79,12 +81,13 @@ def test_sigterm_closes_the_recorder_and_logs_the_stop(
     audit = server.audit()
     assert (audit[-1]["client"], audit[-1]["command"]) == ("server", "stop")
     assert (audit[0]["client"], audit[0]["command"]) == ("server", "start")
-    metas = list((tmp_path / "runs").glob("*/meta.json"))
-    assert len(metas) == 1
-    meta = json.loads(metas[0].read_text(encoding="utf-8"))
-    assert meta["ended_wall"] is not None and meta["ended_wall"] >= meta["started_wall"]
-    rows = (metas[0].parent / "telemetry.csv").read_text(encoding="utf-8").splitlines()
-    assert len(rows) > 500 and rows[-1].count(",") == rows[0].count(",")
+    (run,) = Store(tmp_path).runs(RunQuery())
+    assert run["status"] == "complete", run
+    assert run["ended_wall"] is not None and run["ended_wall"] >= run["started_wall"]
+    folder = tmp_path / "runs" / run["run_id"]
+    assert sorted(p.name for p in folder.iterdir()) == ["telemetry.parquet"]  # sealed
+    table = pq.read_table(folder / "telemetry.parquet")
+    assert table.num_rows == run["samples"] > 500
 
 
 def test_sigterm_exits_with_status_0(start_server: Callable[..., Server], tmp_path: Path) -> None:
@@ -135,7 +138,6 @@ def test_a_run_being_recorded_says_so_and_downloads_while_it_grows(server: Serve
             partial = api.get(f"/runs/{runs[-1]['run_id']}/telemetry.csv")
             assert partial.status_code == 200
             assert partial.headers["content-type"].startswith("text/csv")
-            assert int(partial.headers["content-length"]) == len(partial.content)
             lines = partial.text.split("\n")
             assert lines[0].startswith("seq,t_s,") and lines[-1] == ""
             width = lines[0].count(",")
@@ -149,6 +151,18 @@ def test_a_run_being_recorded_says_so_and_downloads_while_it_grows(server: Serve
         assert done["status"] == "complete" and done["samples"] > 500
         whole = api.get(f"/runs/{done['run_id']}/telemetry.csv").text
         assert len(whole.splitlines()) == done["samples"] + 1
+        # The same samples as Parquet and for numpy, on request.
+        rows = list(csv.DictReader(io.StringIO(whole)))
+        parquet = api.get(f"/runs/{done['run_id']}/telemetry.parquet")
+        assert parquet.status_code == 200
+        table = pq.read_table(io.BytesIO(parquet.content))
+        assert table.column("seq").to_pylist() == [int(row["seq"]) for row in rows]
+        assert table.schema.field("position_um").metadata == {b"unit": b"um"}
+        arrays = np.load(io.BytesIO(api.get(f"/runs/{done['run_id']}/telemetry.npz").content))
+        positions = np.array([float(row["position_um"]) for row in rows])
+        assert np.allclose(arrays["position_um"], positions, atol=1e-5)
+        labels = arrays["mode_labels"][arrays["mode"]]
+        assert labels.tolist() == [row["mode"] for row in rows]
 
 
 def test_past_moves_are_kept_across_a_restart_and_found_by_target_and_settle_time(

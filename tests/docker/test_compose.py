@@ -137,7 +137,9 @@ def test_the_compose_demo_builds_comes_up_and_moves_the_stage_within_10_nm(
 
         t0 = time.monotonic()
         with ConsoleClient(base_url, client_id="smoke") as console:
-            assert console.health() == {"status": "ok", "data_dir": "/data"}
+            health = console.health()
+            assert (health["status"], health["data_dir"]) == ("ok", "/data"), health
+            assert health["telemetry_mb"] >= 0.0
             samples = list(itertools.islice(console.telemetry(), 50))
             assert [s["seq"] for s in samples] == list(
                 range(samples[0]["seq"], samples[0]["seq"] + 50)

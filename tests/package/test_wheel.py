@@ -101,7 +101,7 @@ def test_the_installed_console_serves_the_page_from_any_directory_and_keeps_data
     url, elsewhere, home = served
     health = json.load(urllib.request.urlopen(f"{url}/api/v1/health", timeout=10))
     data_dir = home / ".local" / "share" / "piezo-console"
-    assert health == {"status": "ok", "data_dir": str(data_dir)}
+    assert (health["status"], health["data_dir"]) == ("ok", str(data_dir)), health
     for asset in ("/static/console.js", "/static/console.css", "/vendor/uplot/uPlot.iife.min.js"):
         with urllib.request.urlopen(url + asset, timeout=10) as response:
             assert response.status == 200, asset

@@ -1,6 +1,7 @@
 """The index of runs and moves as a lab uses it: filters that find what was asked and nothing
 else, a run cut by a crash closed as interrupted at the next start, runs of the folder-only
-days indexed once, and a database from a newer console refused, saying so."""
+days indexed once, a database from a newer console refused, saying so, and one from the last
+version migrated; the audit log indexed as it grows."""
 
 from __future__ import annotations
 
@@ -10,7 +11,16 @@ from pathlib import Path
 
 import pytest
 
-from backend.runtime.store import FILENAME, MoveQuery, RunQuery, Store, StoreError
+from backend.runtime.audit import AuditLog
+from backend.runtime.store import (
+    FILENAME,
+    MIGRATIONS,
+    AuditQuery,
+    MoveQuery,
+    RunQuery,
+    Store,
+    StoreError,
+)
 
 
 def _move(i: int, target_um: float, settle_s: float | None, status: str = "settled") -> dict:
@@ -109,3 +119,42 @@ def test_the_index_is_in_wal_mode_and_versioned(tmp_path: Path) -> None:
     db = sqlite3.connect(tmp_path / FILENAME)
     assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     assert db.execute("PRAGMA user_version").fetchone()[0] >= 1
+
+
+def test_a_version_1_index_is_migrated_with_its_rows_kept(tmp_path: Path) -> None:
+    """A database the previous version wrote (schema 1) gains the audit table and the
+    telemetry's size per run, and keeps its runs and moves."""
+    db = sqlite3.connect(tmp_path / FILENAME)
+    db.executescript(MIGRATIONS[0])
+    db.execute(
+        "INSERT INTO runs (run_id, axis, status, started_wall, samples)"
+        " VALUES ('20261201-120000-001', 'x', 'complete', 1.8e9, 77)"
+    )
+    db.execute("PRAGMA user_version = 1")
+    db.commit()
+    db.close()
+    store = Store(tmp_path)
+    (run,) = store.runs(RunQuery())
+    assert (run["samples"], run["bytes"], run["dropped_wall"]) == (77, 0, None)
+    assert store.audit(AuditQuery()) == []
+    version = sqlite3.connect(tmp_path / FILENAME).execute("PRAGMA user_version").fetchone()[0]
+    assert version == len(MIGRATIONS)
+
+
+def test_the_audit_log_is_indexed_once_and_a_half_written_line_waits(tmp_path: Path) -> None:
+    log = AuditLog(tmp_path / "audit.jsonl")
+    store = Store(tmp_path)
+    for i in range(5):
+        log.record("alice" if i % 2 else "bob", "move", "accepted", axis="x", target_um=i * 10.0)
+    log.record("carol", "stop", "accepted", axis="all")
+    assert store.import_audit(log.path) == 6
+    assert store.import_audit(log.path) == 0  # nothing new: nothing twice
+    with log.path.open("a", encoding="utf-8") as f:
+        f.write('{"time": 1.0, "client": "dave", "comm')  # the writer is mid-line
+    assert store.import_audit(log.path) == 0
+    stops = store.audit(AuditQuery(command="stop"))
+    assert [(e["client"], e["axis"]) for e in stops] == [("carol", "all")]
+    alice = store.audit(AuditQuery(client="alice"))
+    assert [e["target_um"] for e in alice] == [10.0, 30.0]
+    assert len(store.audit(AuditQuery(limit=2, offset=4))) == 2
+    log.close()

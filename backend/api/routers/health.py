@@ -12,12 +12,14 @@ router = APIRouter(tags=["health"])
 @router.get(
     "/health", response_model=Health, response_model_exclude_none=True, responses=responses()
 )
-def health(request: Request, service: ServiceDep) -> dict[str, str]:
+def health(request: Request, service: ServiceDep) -> dict[str, str | float]:
     """{"status": "ok"} while the server answers (open to all, for health checks); to a caller
-    who may read, also where the console keeps its data (`data_dir`)."""
-    out = {"status": "ok"}
+    who may read, also where the console keeps its data (`data_dir`) and the space its
+    recorded telemetry takes (`telemetry_mb`)."""
+    out: dict[str, str | float] = {"status": "ok"}
     if may_read(request):
         out["data_dir"] = str(service.data_dir)
+        out["telemetry_mb"] = service.telemetry_mb()
     return out
 
 

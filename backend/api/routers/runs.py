@@ -1,17 +1,16 @@
 from __future__ import annotations
 
-import os
 import re
-from collections.abc import Iterator
 from pathlib import Path as PathType
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Path, Query, status
-from fastapi.responses import StreamingResponse
+from fastapi.responses import Response, StreamingResponse
 
 from backend.api.deps import AxisDep, ReadDep, ServiceDep
 from backend.api.errors import responses
 from backend.api.schemas import PastMove, RunInfo
+from backend.runtime import runfiles
 from backend.runtime.store import MAX_PAGE, MoveQuery, RunQuery
 
 router = APIRouter(tags=["runs"])
@@ -92,6 +91,22 @@ def past_moves(
     )
 
 
+def _run_folder(service: Any, run_id: str) -> PathType:
+    """The folder of a run that has telemetry, or 404."""
+    folder = service.data_dir / "runs" / run_id
+    if not RUN_ID.match(run_id) or runfiles.file_of(folder) is None:
+        raise HTTPException(
+            status.HTTP_404_NOT_FOUND,
+            f"no telemetry for run {run_id[:64]!r}: no such run, or retention dropped its"
+            " telemetry (GET /runs says when)",
+        )
+    return folder
+
+
+def _attachment(name: str) -> dict[str, str]:
+    return {"Content-Disposition": f'attachment; filename="{name}"'}
+
+
 @files.get(
     "/runs/{run_id}/telemetry.csv",
     dependencies=[ReadDep],
@@ -99,52 +114,58 @@ def past_moves(
     responses={
         **responses(404, 422),
         200: {
-            "description": "The run's 1 kHz telemetry, one row per sample (while it records:"
-            " the rows written so far)",
+            "description": "The run's 1 kHz telemetry, one row per sample, the mode by name (while"
+            " it records: the rows written so far)",
             "content": {"text/csv": {"schema": {"type": "string"}}},
         },
     },
 )
 def telemetry_csv(service: ServiceDep, run_id: str = Path(max_length=64)) -> StreamingResponse:
-    if not RUN_ID.match(run_id):
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no run {run_id!r}")
-    path = service.data_dir / "runs" / run_id / "telemetry.csv"
-    try:
-        size = whole_rows(path)
-    except FileNotFoundError:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no run {run_id!r}") from None
-    return StreamingResponse(
-        _read(path, size),
-        media_type="text/csv",
-        headers={
-            "Content-Length": str(size),
-            "Content-Disposition": f'attachment; filename="{run_id}.csv"',
-        },
+    folder = _run_folder(service, run_id)
+    return StreamingResponse(  # formatted in a worker thread, a chunk at a time
+        runfiles.csv_chunks(folder), media_type="text/csv", headers=_attachment(f"{run_id}.csv")
     )
 
 
-CHUNK = 256 * 1024
+@files.get(
+    "/runs/{run_id}/telemetry.parquet",
+    dependencies=[ReadDep],
+    response_class=Response,
+    responses={
+        **responses(404, 422),
+        200: {
+            "description": "The run's 1 kHz telemetry as Parquet (the mode as its code; each"
+            " column's unit in its field metadata); while it records, the samples written so far",
+            "content": {"application/vnd.apache.parquet": {"schema": {"type": "string"}}},
+        },
+    },
+)
+def telemetry_parquet(service: ServiceDep, run_id: str = Path(max_length=64)) -> Response:
+    folder = _run_folder(service, run_id)
+    return Response(
+        runfiles.parquet_bytes(folder),
+        media_type="application/vnd.apache.parquet",
+        headers=_attachment(f"{run_id}.parquet"),
+    )
 
 
-def whole_rows(path: PathType) -> int:
-    """The bytes of the file up to its last complete row: a run still recording grows while it
-    is sent, and its last row may be half written."""
-    with path.open("rb") as f:
-        size = f.seek(0, os.SEEK_END)
-        start = max(0, size - CHUNK)
-        f.seek(start)
-        tail = f.read(size - start)
-    end = tail.rfind(b"\n")
-    return start + end + 1 if end >= 0 else 0
-
-
-def _read(path: PathType, size: int) -> Iterator[bytes]:
-    """The first size bytes, in chunks (starlette runs this iterator in a worker thread)."""
-    with path.open("rb") as f:
-        left = size
-        while left > 0:
-            chunk = f.read(min(CHUNK, left))
-            if not chunk:
-                return
-            left -= len(chunk)
-            yield chunk
+@files.get(
+    "/runs/{run_id}/telemetry.npz",
+    dependencies=[ReadDep],
+    response_class=Response,
+    responses={
+        **responses(404, 422),
+        200: {
+            "description": "The run's 1 kHz telemetry for numpy.load: one array per column, the"
+            " mode as its code and `mode_labels` their names",
+            "content": {"application/octet-stream": {"schema": {"type": "string"}}},
+        },
+    },
+)
+def telemetry_npz(service: ServiceDep, run_id: str = Path(max_length=64)) -> Response:
+    folder = _run_folder(service, run_id)
+    return Response(
+        runfiles.npz_bytes(folder),
+        media_type="application/octet-stream",
+        headers=_attachment(f"{run_id}.npz"),
+    )

@@ -1,0 +1,80 @@
+"""The store as a lab uses it over the API: the audit log asked by command and client, and
+retention set at run time dropping the oldest runs' telemetry while the index of runs and moves
+and the audit log stay; the space used on /health and in the config."""
+
+from __future__ import annotations
+
+import time
+
+import httpx
+
+from tests.api.conftest import CLIENT_ID, Server, move_and_settle
+
+
+def _runs_finished(api: httpx.Client, count: int) -> list[dict]:
+    deadline = time.monotonic() + 15.0
+    while True:
+        runs = api.get("/runs").json()
+        if len(runs) >= count and all(r["status"] == "complete" for r in runs):
+            return runs
+        assert time.monotonic() < deadline, runs
+        time.sleep(0.1)
+
+
+def test_the_audit_log_is_asked_by_command_and_client(server: Server) -> None:
+    with server.client() as api:
+        move_and_settle(api, target_um=120.0)
+        stopped = httpx.post(
+            f"{server.base_url}/api/v1/stop", headers={"X-Client-Id": "bystander"}, timeout=10
+        )
+        assert stopped.status_code == 202
+        deadline = time.monotonic() + 3.0
+        while not (stops := api.get("/audit", params={"command": "stop"}).json()):
+            assert time.monotonic() < deadline, "the stop never reached the audit index"
+            time.sleep(0.1)
+        assert [(e["client"], e["result"], e["axis"]) for e in stops] == [
+            ("bystander", "accepted", "all")
+        ]
+        mine = api.get("/audit", params={"client": CLIENT_ID, "command": "move"}).json()
+        assert [e["target_um"] for e in mine] == [120.0]
+        assert all(e["time"] <= time.time() for e in mine)
+        refused = api.get("/audit", params={"limit": 0})
+        assert refused.status_code == 422 and "limit" in refused.text
+
+
+def test_retention_set_at_run_time_drops_the_oldest_telemetry_and_keeps_the_index(
+    server: Server,
+) -> None:
+    with server.client() as api:
+        for target in (100.0, 300.0, 150.0):
+            move_and_settle(api, target_um=target)
+            time.sleep(1.2)  # the run ends one second after the stage is back at rest
+        runs = _runs_finished(api, 3)
+        used = api.get("/health").json()["telemetry_mb"]
+        assert sum(r["bytes"] for r in runs) > 0
+        assert abs(used - sum(r["bytes"] for r in runs) / 1e6) <= 0.0005  # MB to the kB
+        bad = api.patch("/config", json={"retention_max_mb": -1})
+        assert bad.status_code == 422 and "retention_max_mb" in bad.text
+        assert api.get("/config").json()["retention_max_mb"] is None  # changed nothing
+        # Keep about the newest run's worth: the two older ones go, oldest first.
+        keep_mb = (runs[-1]["bytes"] + runs[-2]["bytes"] // 2) / 1e6
+        config = api.patch("/config", json={"retention_max_mb": keep_mb})
+        assert config.status_code == 200, config.text
+        assert config.json()["retention_max_mb"] == keep_mb
+        deadline = time.monotonic() + 3.0
+        while not api.get("/runs").json()[1].get("dropped_wall"):
+            assert time.monotonic() < deadline, "retention never ran"
+            time.sleep(0.1)
+        after = api.get("/runs").json()
+        assert [r["dropped_wall"] is not None for r in after] == [True, True, False]
+        assert [r["bytes"] for r in after] == [0, 0, runs[-1]["bytes"]]
+        gone = api.get(f"/runs/{after[0]['run_id']}/telemetry.csv")
+        assert gone.status_code == 404 and "retention" in gone.json()["detail"]
+        kept = api.get(f"/runs/{after[-1]['run_id']}/telemetry.csv")
+        assert kept.status_code == 200 and kept.text.startswith("seq,t_s,")
+        assert [m["target_um"] for m in api.get("/moves").json()] == [100.0, 300.0, 150.0]
+        assert api.get("/health").json()["telemetry_mb"] < used
+        entries = api.get("/audit", params={"command": "config"}).json()
+        assert entries[-1]["changes"] == {"retention_max_mb": keep_mb}
+        # 0: no limit again.
+        assert api.patch("/config", json={"retention_max_mb": 0}).json()["retention_max_mb"] is None
