@@ -137,3 +137,49 @@ def test_bench_realtime_moves_a_board_on_its_own_clock_and_shows_the_stall() -> 
     assert "error" not in stall, stall
     assert stall["zeroed_after_ms"] <= stall["horizon_ms"] + 1, stall
     assert "played the last of its" in stall["fault"], stall  # the board's horizon, named
+
+
+def test_bench_store_measures_a_small_store_and_its_queries_find_what_they_ask() -> None:
+    done = run(
+        "bench", "store", "--axes", "2", "--moves", "2000", "--telemetry-gb", "0.02", "--json"
+    )
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    assert result["index"]["moves"] == 2000 and result["index"]["runs"] >= 1
+    # Parquet is smaller than the CSV the recorder used to write, for the same samples.
+    assert result["sizes"]["csv_over_parquet"] > 1.0
+    assert result["throughput"]["axes"] == 2 and result["throughput"]["samples_per_s"] > 0
+    queries = result["queries"]
+    assert queries["moves, page at offset 90,000"]["rows"] == 0  # past the last of 2000
+    assert queries["moves that failed (one page)"]["rows"] > 0
+    assert result["retention"]["telemetry_gb_after"] <= 0.9 * result["index"]["telemetry_gb"]
+
+
+def test_bench_soak_keeps_the_store_consistent_and_a_killed_server_loses_under_a_second() -> None:
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "backend.cli",
+            "bench",
+            "soak",
+            "--minutes",
+            "0.5",
+            "--clients",
+            "2",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    store = result["store"]
+    assert result["moves_sent"] >= 15 and not result["refused"], result
+    assert store["runs_inconsistent_count"] == 0, store["runs_inconsistent"]
+    assert store["moves_without_telemetry_count"] == 0, store["moves_without_telemetry"]
+    assert store["audit_unreadable"] == 0 and store["audit_indexed"] == store["audit_lines"]
+    kill = result["sigkill"]
+    assert kill["status_after_restart"] == "interrupted" and 0 <= kill["lost_s"] <= 1.0, kill
