@@ -201,6 +201,7 @@ def _serve(args: argparse.Namespace) -> int:
     from backend.runtime.loopproc import LoopStartError
     from backend.runtime.recorder import Retention
     from backend.runtime.service import ConsoleService
+    from backend.runtime.store import StoreError, StoreSpec
 
     token = args.token or os.environ.get("PIEZO_CONSOLE_TOKEN") or None
     try:
@@ -251,15 +252,21 @@ def _serve(args: argparse.Namespace) -> int:
         sock.bind((args.host, args.port))
     except OSError as exc:
         raise _UsageError(f"cannot listen on {args.host}:{args.port}: {exc.strerror}") from None
-    service = ConsoleService(
-        axes,
-        data_dir,
-        rt_priority=args.rt_priority or None,
-        retention=Retention(
-            max_bytes=round(args.keep_mb * 1e6) if args.keep_mb else None,
-            max_age_s=args.keep_days * 86_400.0 if args.keep_days else None,
-        ),
-    )
+    store_url = args.store or os.environ.get("PIEZO_CONSOLE_STORE") or None
+    try:
+        service = ConsoleService(
+            axes,
+            data_dir,
+            rt_priority=args.rt_priority or None,
+            retention=Retention(
+                max_bytes=round(args.keep_mb * 1e6) if args.keep_mb else None,
+                max_age_s=args.keep_days * 86_400.0 if args.keep_days else None,
+            ),
+            store=StoreSpec(store_url, args.console_name),
+        )
+    except StoreError as exc:
+        sock.close()
+        raise _UsageError(f"the store cannot be used: {exc}") from None
     try:
         service.start()
     except LoopStartError as exc:
@@ -283,7 +290,7 @@ def _serve(args: argparse.Namespace) -> int:
     )
     print(
         f"piezo-console: console at http://{host}:{port}/  (API /api/v1, docs /docs; "
-        f"{stages}; data: {data_dir})",
+        f"{stages}; data: {data_dir}; index: {service.recorder.store.where})",
         flush=True,
     )
     for spec in axes:
@@ -448,6 +455,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--data-dir",
         help="recorded runs and the audit log (default: PIEZO_CONSOLE_DATA, else the user's "
         "data directory, e.g. ~/.local/share/piezo-console)",
+    )
+    serve.add_argument(
+        "--store",
+        metavar="URL",
+        help="keep the index of runs, moves and the audit log in PostgreSQL "
+        "(postgresql://user:password@host:port/db; or PIEZO_CONSOLE_STORE) instead of the "
+        "SQLite file in the data directory; telemetry stays in the data directory",
+    )
+    serve.add_argument(
+        "--console-name",
+        metavar="NAME",
+        help="this console's name in a shared store (default: the host's name); consoles "
+        "that share a store need names of their own",
     )
     serve.add_argument(
         "--keep-mb",

@@ -1,5 +1,6 @@
-"""Fixtures shared by the suites that drive a real browser (tests/browser, tests/package): one
-Playwright driver and one Chromium for the whole session (two sync drivers cannot run at once)."""
+"""Fixtures shared by several suites: one Playwright driver and one Chromium for the whole session
+(tests/browser, tests/package: two sync drivers cannot run at once), and one real PostgreSQL
+server (tests/runtime, tests/api), started when a test first asks for it."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import pytest
 from playwright.sync_api import Browser, Playwright, sync_playwright
 
 from backend.benchmarks.console import CHROMIUM, CHROMIUM_ARGS
+from tests.postgres import fresh_database, postgres_server
 
 
 @pytest.fixture(scope="session")
@@ -27,3 +29,16 @@ def browser(playwright_driver: Playwright) -> Iterator[Browser]:
     b = playwright_driver.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
     yield b
     b.close()
+
+
+@pytest.fixture(scope="session")
+def postgres() -> Iterator[str]:
+    with postgres_server() as url:
+        yield url
+
+
+@pytest.fixture
+def postgres_db(postgres: str, request: pytest.FixtureRequest) -> str:
+    """An empty database of its own for each test."""
+    name = "t_" + "".join(c if c.isalnum() else "_" for c in request.node.name)[:50].lower()
+    return fresh_database(postgres, name)

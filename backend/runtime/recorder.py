@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import queue
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -17,7 +18,7 @@ from backend.records import Mode
 from backend.runtime import audit, runfiles
 from backend.runtime.axis import MoveRecord
 from backend.runtime.metrics import move_metrics
-from backend.runtime.store import AuditQuery, MoveQuery, RunQuery, Store
+from backend.runtime.store import AuditQuery, MoveQuery, RunQuery, Store, StoreSpec
 from backend.runtime.telemetry import TelemetryRing
 
 ACTIVE = {m.code for m in Mode if m.moving}
@@ -133,11 +134,16 @@ class Recorder:
     and a row in the index (backend.runtime.store), as has every finished move with its
     metrics. Runs a crash left unsealed are sealed when the recorder is made."""
 
-    def __init__(self, data_dir: Path, retention: Retention | None = None) -> None:
+    def __init__(
+        self, data_dir: Path, retention: Retention | None = None, store: StoreSpec | None = None
+    ) -> None:
         self.runs_dir = data_dir / "runs"
         self.runs_dir.mkdir(parents=True, exist_ok=True)
         self.audit_path = data_dir / audit.FILENAME
-        self.store = Store(data_dir)
+        spec = store or StoreSpec()
+        self.store = Store(data_dir, spec.url, spec.console)
+        self.store_errors = 0
+        self.last_store_error: str | None = None
         self.retention = retention or Retention()
         self._retention_due = 0.0
         self.dropped_runs = 0
@@ -173,6 +179,7 @@ class Recorder:
         self._pass()
         for stream in self._streams.values():
             stream.end()
+        self.store.close()
 
     def runs(self, query: RunQuery | None = None) -> list[dict[str, Any]]:
         """The runs the query asks for (all, by default), oldest first: "recording" while
@@ -205,7 +212,17 @@ class Recorder:
 
     def _loop(self) -> None:
         while not self._stop.wait(PERIOD_S):
-            self._pass()
+            try:
+                self._pass()
+            except Exception as exc:  # the store unreachable (PostgreSQL restarted), disk full
+                # The telemetry files keep being written; the index misses what this pass
+                # wrote to it. Said once per kind of error, counted, and tried again.
+                self.store_errors += 1
+                text = f"{type(exc).__name__}: {exc}".strip()
+                if text != self.last_store_error:
+                    print(f"piezo-console: recorder: {text} (trying again)", file=sys.stderr)
+                self.last_store_error = text
+                self.store.forget_connection()
 
     def _pass(self) -> None:
         with self.store.batch():  # one commit per pass

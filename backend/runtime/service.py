@@ -25,7 +25,7 @@ from backend.runtime.lease import Caller, ControlLease, Refused
 from backend.runtime.loopproc import LoopStartError
 from backend.runtime.recorder import Recorder, Retention
 from backend.runtime.servo import um
-from backend.runtime.store import AuditQuery, MoveQuery, RunQuery
+from backend.runtime.store import AuditQuery, MoveQuery, RunQuery, StoreSpec
 from backend.runtime.worker import Ready
 
 MAX_JOG_SPEED_M_S = 5e-3
@@ -60,12 +60,13 @@ class ConsoleService:
         data_dir: Path,
         rt_priority: int | None = 50,
         retention: Retention | None = None,
+        store: StoreSpec | None = None,
     ) -> None:
         self.data_dir = data_dir
         self.audit = AuditLog(data_dir / audit.FILENAME)
         self.axes: dict[str, Axis] = {}
         first = axes[0]
-        self.recorder = Recorder(data_dir, retention)
+        self.recorder = Recorder(data_dir, retention, store)
         for spec in axes:
             self.axes[spec.name] = Axis(
                 spec.name,
@@ -411,6 +412,9 @@ class ConsoleService:
             "pulses_dropped": s.pulses_dropped,
             "horizon_ticks": s.horizon_ticks,
             "recorder_lost_samples": self.recorder.lost_samples,
+            "store": self.recorder.store.where,
+            "store_errors": self.recorder.store_errors,
+            "store_last_error": self.recorder.last_store_error,
             "loop_alive": axis.loop.alive,
             "loop_pid": axis.loop.pid,
             "loop_restarts": axis.loop.restarts,

@@ -1,32 +1,39 @@
-"""The index of what the console recorded: its runs and every finished move with its metrics, in
-an SQLite database, one file in the data directory (`console.sqlite3`), so that a lab can ask
-"every move to 400 um last week that took longer than 0.3 s" without reading the telemetry.
+"""The index of what the console recorded: its runs, every finished move with its metrics, and the
+audit log, so that a lab can ask "every move to 400 um last week that took longer than 0.3 s"
+without reading the telemetry. By default an SQLite database, one file in the data directory
+(`console.sqlite3`); a lab with many consoles can keep it in PostgreSQL instead
+(`serve --store postgresql://...`): one schema for all its consoles, each row naming its console
+and axis, each console reading its own.
 
-- WAL mode: readers (the API) never wait for the recorder's writes, nor it for them.
-- The schema is versioned (`PRAGMA user_version`): MIGRATIONS[i] takes version i to i + 1, run
-  in order at open, each in one transaction, so a database of an older version is brought up
-  to date and one of a newer version is refused, saying so.
+- SQLite in WAL mode: readers (the API) never wait for the recorder's writes, nor it for them.
+- The schema is versioned: MIGRATIONS[i] (SQLite, `PRAGMA user_version`) or PG_MIGRATIONS[i]
+  (PostgreSQL, the table piezo_schema) takes version i to i + 1, run in order at open, each in
+  one transaction, so an index of an older version is brought up to date and one of a newer
+  version is refused, saying so.
 - Only the recorder's thread writes, and API requests read, each through its own connection;
   the control loop never touches it.
 - At open, runs still marked "recording" (a server killed mid-run) are closed as
   "interrupted", and runs recorded before the index existed (a folder with meta.json) are
   indexed once, with nothing lost.
 
-The 1 kHz telemetry stays in each run's folder (backend.runtime.runfiles); the index keeps its
-size, and when retention dropped it. The audit log stays a file of JSON lines, written at each
-command; the recorder's thread indexes its new lines a few times a second.
+The 1 kHz telemetry stays in each run's folder in the data directory (backend.runtime.runfiles);
+the index keeps its size, and when retention dropped it. The audit log stays a file of JSON
+lines, written at each command; the recorder's thread indexes its new lines a few times a
+second.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import socket
 import sqlite3
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 FILENAME = "console.sqlite3"
 MIGRATIONS = (
@@ -64,8 +71,11 @@ MIGRATIONS = (
     """
     ALTER TABLE runs ADD COLUMN bytes INTEGER NOT NULL DEFAULT 0;
     ALTER TABLE runs ADD COLUMN dropped_wall REAL;
+    ALTER TABLE runs ADD COLUMN console TEXT NOT NULL DEFAULT '';
+    ALTER TABLE moves ADD COLUMN console TEXT NOT NULL DEFAULT '';
     CREATE TABLE audit (
         id INTEGER PRIMARY KEY,
+        console TEXT NOT NULL,
         time REAL NOT NULL,
         client TEXT NOT NULL,
         command TEXT NOT NULL,
@@ -73,7 +83,12 @@ MIGRATIONS = (
         details TEXT
     );
     CREATE INDEX audit_time ON audit (time);
-    CREATE TABLE imported (source TEXT PRIMARY KEY, offset INTEGER NOT NULL);
+    CREATE TABLE imported (
+        console TEXT NOT NULL,
+        source TEXT NOT NULL,
+        byte_offset INTEGER NOT NULL,
+        PRIMARY KEY (console, source)
+    );
     DROP INDEX moves_received;
     CREATE INDEX moves_order ON moves (received_wall, move_id);
     DROP INDEX runs_started;
@@ -82,6 +97,62 @@ MIGRATIONS = (
 )
 AUDIT_FIELDS = ("time", "client", "command", "result")
 VERSION = len(MIGRATIONS)
+# The same index in PostgreSQL, for many consoles: every row names its console.
+PG_MIGRATIONS = (
+    """
+    CREATE TABLE runs (
+        console TEXT NOT NULL,
+        run_id TEXT NOT NULL,
+        axis TEXT NOT NULL,
+        status TEXT NOT NULL CHECK (status IN ('recording', 'complete', 'interrupted')),
+        started_wall DOUBLE PRECISION NOT NULL,
+        ended_wall DOUBLE PRECISION,
+        started_stage_s DOUBLE PRECISION,
+        first_seq BIGINT,
+        samples BIGINT NOT NULL DEFAULT 0,
+        bytes BIGINT NOT NULL DEFAULT 0,
+        dropped_wall DOUBLE PRECISION,
+        PRIMARY KEY (console, run_id)
+    );
+    CREATE INDEX runs_order ON runs (console, started_wall, run_id);
+    CREATE TABLE moves (
+        console TEXT NOT NULL,
+        move_id TEXT NOT NULL,
+        axis TEXT NOT NULL,
+        received_wall DOUBLE PRECISION NOT NULL,
+        status TEXT NOT NULL,
+        target_um DOUBLE PRECISION NOT NULL,
+        start_um DOUBLE PRECISION,
+        client TEXT,
+        reason TEXT,
+        settle_s DOUBLE PRECISION,
+        final_error_nm DOUBLE PRECISION,
+        metrics TEXT,
+        PRIMARY KEY (console, axis, move_id, received_wall)
+    );
+    CREATE INDEX moves_order ON moves (console, received_wall, move_id);
+    CREATE INDEX moves_target ON moves (console, target_um);
+    CREATE INDEX moves_settle ON moves (console, settle_s);
+    CREATE TABLE audit (
+        id BIGSERIAL PRIMARY KEY,
+        console TEXT NOT NULL,
+        time DOUBLE PRECISION NOT NULL,
+        client TEXT NOT NULL,
+        command TEXT NOT NULL,
+        result TEXT NOT NULL,
+        details TEXT
+    );
+    CREATE INDEX audit_time ON audit (console, time);
+    CREATE TABLE imported (
+        console TEXT NOT NULL,
+        source TEXT NOT NULL,
+        byte_offset BIGINT NOT NULL,
+        PRIMARY KEY (console, source)
+    );
+    """,
+)
+PG_VERSION = len(PG_MIGRATIONS)
+PG_LOCK = 0x7069657A6F  # the advisory lock consoles take to migrate one at a time
 # The most rows one query returns: a page of 1,000 moves is read in about 25 ms on a 2-core VM,
 # one of 10,000 took 230 ms (decoding rows into Python, not finding them); ask for more pages.
 MAX_PAGE = 1000
@@ -125,38 +196,114 @@ class AuditQuery:
     offset: int = 0
 
 
+def default_console_name() -> str:
+    return socket.gethostname()
+
+
+@dataclass(frozen=True, slots=True)
+class StoreSpec:
+    """Where the index lives: url None, SQLite in the data directory; else PostgreSQL."""
+
+    url: str | None = None
+    console: str | None = None  # the console's name in a shared store (default: host name)
+
+
+def redacted(url: str) -> str:
+    """A store's URL without its password, to be printed."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    netloc = parts.netloc.replace(f":{parts.password}@", ":***@", 1)
+    return parts._replace(netloc=netloc).geturl()
+
+
 class Store:
-    def __init__(self, data_dir: Path) -> None:
+    """The index, in SQLite in data_dir (url None) or in the PostgreSQL database at url
+    (`postgresql://user:password@host:port/dbname`), as the console `console`."""
+
+    def __init__(self, data_dir: Path, url: str | None = None, console: str | None = None) -> None:
+        self.console = console or default_console_name()
+        self.postgres = url is not None
+        if url is not None and urlsplit(url).scheme not in ("postgresql", "postgres"):
+            raise StoreError(f"--store {redacted(url)}: only postgresql://... is supported")
+        self.where = redacted(url) if url is not None else str(data_dir / FILENAME)
         self.path = data_dir / FILENAME
+        self._url = url
         self._local = threading.local()
         self._write_lock = threading.RLock()
-        db = self._db()
+        self._connections: list[Any] = []
+        # Only this console's rows, where several share the index.
+        self._mine = ("console = ?", self.console if self.postgres else None)
         try:
-            db.execute("PRAGMA journal_mode=WAL")
-            self._migrate(db)
-        except sqlite3.DatabaseError as exc:
-            raise StoreError(f"{self.path}: {exc}") from None
+            db = self._db()
+            if self.postgres:
+                self._migrate_postgres(db)
+            else:
+                db.execute("PRAGMA journal_mode=WAL")
+                self._migrate(db)
+        except StoreError:
+            self.close()
+            raise
+        except Exception as exc:  # sqlite3.DatabaseError, psycopg.Error
+            self.close()
+            raise StoreError(f"{self.where}: {exc}".strip()) from None
         self.interrupted_at_open = self._close_interrupted()
         self.imported_at_open = self._import_folders(data_dir / "runs")
 
-    def _db(self) -> sqlite3.Connection:
-        """This thread's connection (sqlite3 connections are not shared between threads)."""
-        db: sqlite3.Connection | None = getattr(self._local, "db", None)
+    def _db(self) -> Any:
+        """This thread's connection (connections are not shared between threads)."""
+        db = getattr(self._local, "db", None)
         if db is None:
-            db = sqlite3.connect(self.path, timeout=10.0, isolation_level=None)
-            db.row_factory = sqlite3.Row
-            db.execute("PRAGMA synchronous=NORMAL")
-            db.execute("PRAGMA busy_timeout=10000")
+            if self._url is not None:
+                import psycopg
+                from psycopg.rows import dict_row
+
+                db = psycopg.connect(
+                    self._url, autocommit=True, row_factory=dict_row, connect_timeout=10
+                )
+            else:
+                db = sqlite3.connect(self.path, timeout=10.0, isolation_level=None)
+                db.row_factory = sqlite3.Row
+                db.execute("PRAGMA synchronous=NORMAL")
+                db.execute("PRAGMA busy_timeout=10000")
             self._local.db = db
+            self._local.depth = 0
+            with self._write_lock:
+                self._connections.append(db)
         return db
+
+    def close(self) -> None:
+        """Every thread's connection closed (the console is stopping)."""
+        with self._write_lock:
+            for db in self._connections:
+                with contextlib.suppress(Exception):
+                    db.close()
+            self._connections.clear()
+        self._local = threading.local()
+
+    def forget_connection(self) -> None:
+        """After an error: this thread connects again at its next use."""
+        db = getattr(self._local, "db", None)
+        self._local.db = None
+        if db is not None:
+            with self._write_lock:
+                if db in self._connections:
+                    self._connections.remove(db)
+            with contextlib.suppress(Exception):
+                db.close()
+
+    def _sql(self, sql: str) -> str:
+        return sql.replace("?", "%s") if self.postgres else sql
+
+    def _exec(self, sql: str, params: tuple[Any, ...] = ()) -> Any:
+        return self._db().execute(self._sql(sql), params)
+
+    def _rows(self, sql: str, params: tuple[Any, ...] = ()) -> list[dict[str, Any]]:
+        return [dict(row) for row in self._exec(sql, params).fetchall()]
 
     def _migrate(self, db: sqlite3.Connection) -> None:
         version = int(db.execute("PRAGMA user_version").fetchone()[0])
-        if version > VERSION:
-            raise StoreError(
-                f"{self.path} has schema version {version}, newer than this console's "
-                f"({VERSION}): a newer version of the console wrote it"
-            )
+        self._refuse_newer(version, VERSION)
         for target in range(version + 1, VERSION + 1):
             db.execute("BEGIN IMMEDIATE")
             try:
@@ -168,9 +315,28 @@ class Store:
                 db.execute("ROLLBACK")
                 raise
 
-    def _write(self, sql: str, params: tuple[Any, ...] | dict[str, Any] = ()) -> None:
+    def _migrate_postgres(self, db: Any) -> None:
+        with db.transaction():
+            db.execute("SELECT pg_advisory_xact_lock(%s)", (PG_LOCK,))  # one console at a time
+            db.execute("CREATE TABLE IF NOT EXISTS piezo_schema (version INTEGER NOT NULL)")
+            row = db.execute("SELECT max(version) AS v FROM piezo_schema").fetchone()
+            version = int(row["v"] or 0)
+            self._refuse_newer(version, PG_VERSION)
+            for target in range(version + 1, PG_VERSION + 1):
+                for statement in _statements(PG_MIGRATIONS[target - 1]):
+                    db.execute(statement)
+                db.execute("INSERT INTO piezo_schema (version) VALUES (%s)", (target,))
+
+    def _refuse_newer(self, version: int, known: int) -> None:
+        if version > known:
+            raise StoreError(
+                f"{self.where} has schema version {version}, newer than this console's "
+                f"({known}): a newer version of the console wrote it"
+            )
+
+    def _write(self, sql: str, params: tuple[Any, ...] = ()) -> Any:
         with self._write_lock:
-            self._db().execute(sql, params)
+            return self._exec(sql, params)
 
     @contextlib.contextmanager
     def batch(self) -> Iterator[None]:
@@ -178,30 +344,33 @@ class Store:
         row. Rolled back, and the error raised, if one fails."""
         with self._write_lock:
             db = self._db()
-            if db.in_transaction:  # already inside a batch of this thread
+            if self._local.depth:  # already inside a batch of this thread
                 yield
                 return
-            db.execute("BEGIN IMMEDIATE")
+            db.execute("BEGIN" if self.postgres else "BEGIN IMMEDIATE")
+            self._local.depth = 1
             try:
                 yield
             except BaseException:
-                db.execute("ROLLBACK")
+                with contextlib.suppress(Exception):
+                    db.execute("ROLLBACK")
                 raise
+            finally:
+                self._local.depth = 0
             db.execute("COMMIT")
 
     # --- runs --------------------------------------------------------------------------------
     def _close_interrupted(self) -> int:
-        with self._write_lock:
-            cur = self._db().execute(
-                "UPDATE runs SET status = 'interrupted' WHERE status = 'recording'"
-            )
-            return cur.rowcount
+        where, params = _where("status = 'recording'", self._mine)
+        cur = self._write(f"UPDATE runs SET status = 'interrupted' {where}", params)
+        return int(cur.rowcount)
 
     def _import_folders(self, runs_dir: Path) -> int:
         """Runs recorded before the index (a folder with meta.json), indexed once."""
         if not runs_dir.is_dir():
             return 0
-        known = {row[0] for row in self._db().execute("SELECT run_id FROM runs")}
+        where, params = _where(self._mine)
+        known = {row["run_id"] for row in self._rows(f"SELECT run_id FROM runs {where}", params)}
         count = 0
         for meta in sorted(runs_dir.glob("*/meta.json")):
             if meta.parent.name in known:
@@ -214,9 +383,11 @@ class Store:
                 continue
             ended = info.get("ended_wall")
             self._write(
-                "INSERT OR IGNORE INTO runs (run_id, axis, status, started_wall, ended_wall,"
-                " started_stage_s, first_seq, samples) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                "INSERT INTO runs (console, run_id, axis, status, started_wall, ended_wall,"
+                " started_stage_s, first_seq, samples) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)"
+                " ON CONFLICT DO NOTHING",
                 (
+                    self.console,
                     run_id,
                     str(info.get("axis", "x")),
                     "complete" if ended else "interrupted",
@@ -232,42 +403,83 @@ class Store:
 
     def run_started(self, run: dict[str, Any]) -> None:
         self._write(
-            "INSERT INTO runs (run_id, axis, status, started_wall, started_stage_s, first_seq,"
-            " samples) VALUES (:run_id, :axis, 'recording', :started_wall, :started_stage_s,"
-            " :first_seq, :samples)",
-            run,
+            "INSERT INTO runs (console, run_id, axis, status, started_wall, started_stage_s,"
+            " first_seq, samples) VALUES (?, ?, ?, 'recording', ?, ?, ?, ?)",
+            (
+                self.console,
+                run["run_id"],
+                run["axis"],
+                run["started_wall"],
+                run["started_stage_s"],
+                run["first_seq"],
+                run["samples"],
+            ),
         )
+
+    def _update_run(self, assignments: str, values: tuple[Any, ...], run_id: str) -> None:
+        where, params = _where(("run_id = ?", run_id), self._mine)
+        self._write(f"UPDATE runs SET {assignments} {where}", (*values, *params))
 
     def run_written(self, run_id: str, samples: int) -> None:
-        self._write("UPDATE runs SET samples = ? WHERE run_id = ?", (samples, run_id))
+        self._update_run("samples = ?", (samples,), run_id)
 
     def run_ended(self, run_id: str, ended_wall: float, samples: int) -> None:
-        self._write(
-            "UPDATE runs SET status = 'complete', ended_wall = ?, samples = ? WHERE run_id = ?",
-            (ended_wall, samples, run_id),
+        self._update_run(
+            "status = 'complete', ended_wall = ?, samples = ?", (ended_wall, samples), run_id
         )
+
+    def run_sealed(self, run_id: str, size: int) -> None:
+        self._update_run("bytes = ?", (size,), run_id)
+
+    def run_dropped(self, run_id: str, when_wall: float) -> None:
+        self._update_run("dropped_wall = ?, bytes = 0", (when_wall,), run_id)
 
     def runs(self, q: RunQuery) -> list[dict[str, Any]]:
         where, params = _where(
+            self._mine,
             ("axis = ?", q.axis),
             ("status = ?", q.status),
             ("started_wall >= ?", q.since_wall),
             ("started_wall < ?", q.until_wall),
         )
-        rows = self._db().execute(
-            _page("runs", where, "started_wall, run_id"),
+        rows = self._rows(
+            self._page("runs", where, "started_wall, run_id"),
             (*params, min(q.limit, MAX_PAGE), q.offset),
         )
-        return [dict(row) for row in rows]
+        for row in rows:
+            row.pop("console", None)
+        return rows
+
+    def kept_runs(self) -> list[dict[str, Any]]:
+        """Runs whose telemetry is still on disk and no longer recording, oldest first."""
+        where, params = _where("dropped_wall IS NULL", "status != 'recording'", self._mine)
+        return self._rows(
+            f"SELECT run_id, started_wall, ended_wall, bytes FROM runs {where}"
+            " ORDER BY started_wall, run_id",
+            params,
+        )
+
+    def telemetry_bytes(self) -> int:
+        where, params = _where("dropped_wall IS NULL", self._mine)
+        (row,) = self._rows(f"SELECT sum(bytes) AS kept FROM runs {where}", params)
+        return int(row["kept"] or 0)
 
     # --- moves -------------------------------------------------------------------------------
     def move_finished(self, move: dict[str, Any], received_wall: float) -> None:
         metrics = move.get("metrics") or {}
+        key = (
+            "console, axis, move_id, received_wall"
+            if self.postgres
+            else "axis, move_id, received_wall"
+        )
         self._write(
-            "INSERT OR REPLACE INTO moves (move_id, axis, received_wall, status, target_um,"
+            "INSERT INTO moves (console, move_id, axis, received_wall, status, target_um,"
             " start_um, client, reason, settle_s, final_error_nm, metrics)"
-            " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            f" VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT ({key}) DO UPDATE SET"
+            " status = excluded.status, reason = excluded.reason, settle_s = excluded.settle_s,"
+            " final_error_nm = excluded.final_error_nm, metrics = excluded.metrics",
             (
+                self.console,
                 move["move_id"],
                 move["axis"],
                 received_wall,
@@ -284,6 +496,7 @@ class Store:
 
     def moves(self, q: MoveQuery) -> list[dict[str, Any]]:
         where, params = _where(
+            self._mine,
             ("axis = ?", q.axis),
             ("status = ?", q.status),
             ("received_wall >= ?", q.since_wall),
@@ -293,46 +506,26 @@ class Store:
             ("settle_s >= ?", q.settle_min_s),
             ("settle_s <= ?", q.settle_max_s),
         )
-        rows = self._db().execute(
-            _page("moves", where, "received_wall, move_id"),
+        rows = self._rows(
+            self._page("moves", where, "received_wall, move_id"),
             (*params, min(q.limit, MAX_PAGE), q.offset),
         )
-        out = []
         for row in rows:
-            item = dict(row)
-            text = item.pop("metrics")
-            item["metrics"] = json.loads(text) if text else None
-            out.append(item)
-        return out
-
-    def run_sealed(self, run_id: str, size: int) -> None:
-        self._write("UPDATE runs SET bytes = ? WHERE run_id = ?", (size, run_id))
-
-    def kept_runs(self) -> list[dict[str, Any]]:
-        """Runs whose telemetry is still on disk and no longer recording, oldest first."""
-        rows = self._db().execute(
-            "SELECT run_id, started_wall, ended_wall, bytes FROM runs WHERE dropped_wall IS NULL"
-            " AND status != 'recording' ORDER BY started_wall, run_id"
-        )
-        return [dict(row) for row in rows]
-
-    def telemetry_bytes(self) -> int:
-        row = self._db().execute("SELECT sum(bytes) FROM runs WHERE dropped_wall IS NULL")
-        return int(row.fetchone()[0] or 0)
-
-    def run_dropped(self, run_id: str, when_wall: float) -> None:
-        self._write(
-            "UPDATE runs SET dropped_wall = ?, bytes = 0 WHERE run_id = ?", (when_wall, run_id)
-        )
+            row.pop("console", None)
+            text = row.pop("metrics")
+            row["metrics"] = json.loads(text) if text else None
+        return rows
 
     # --- the audit log -----------------------------------------------------------------------
     def import_audit(self, path: Path) -> int:
         """The audit log's new whole lines (JSON, one entry each) indexed, from where the last
         import ended; the file stays the log, the index is for asking. Returns the entries."""
-        db = self._db()
         source = str(path.name)
-        row = db.execute("SELECT offset FROM imported WHERE source = ?", (source,)).fetchone()
-        offset = int(row[0]) if row else 0
+        done = self._rows(
+            "SELECT byte_offset FROM imported WHERE console = ? AND source = ?",
+            (self.console, source),
+        )
+        offset = int(done[0]["byte_offset"]) if done else 0
         try:
             with path.open("rb") as f:
                 size = f.seek(0, 2)
@@ -352,61 +545,73 @@ class Store:
                 core = tuple(entry.pop(k) for k in AUDIT_FIELDS)
             except (ValueError, KeyError, AttributeError):
                 continue  # a line this version cannot read stays in the file
-            rows.append((*core, json.dumps(entry) if entry else None))
+            rows.append((self.console, *core, json.dumps(entry) if entry else None))
         with self.batch():
-            db.executemany(
-                "INSERT INTO audit (time, client, command, result, details) VALUES (?, ?, ?, ?, ?)",
-                rows,
-            )
-            db.execute(
-                "INSERT OR REPLACE INTO imported (source, offset) VALUES (?, ?)",
-                (source, offset + end),
+            db = self._db()
+            if rows:
+                db.cursor().executemany(
+                    self._sql(
+                        "INSERT INTO audit (console, time, client, command, result, details)"
+                        " VALUES (?, ?, ?, ?, ?, ?)"
+                    ),
+                    rows,
+                )
+            self._exec(
+                "INSERT INTO imported (console, source, byte_offset) VALUES (?, ?, ?)"
+                " ON CONFLICT (console, source) DO UPDATE SET byte_offset = excluded.byte_offset",
+                (self.console, source, offset + end),
             )
         return len(rows)
 
     def audit(self, q: AuditQuery) -> list[dict[str, Any]]:
         where, params = _where(
+            self._mine,
             ("client = ?", q.client),
             ("command = ?", q.command),
             ("time >= ?", q.since_wall),
             ("time < ?", q.until_wall),
         )
-        rows = self._db().execute(
+        rows = self._rows(
             f"SELECT * FROM audit {where} ORDER BY time, id LIMIT ? OFFSET ?",
             (*params, min(q.limit, MAX_PAGE), q.offset),
         )
         out = []
         for row in rows:
-            item = dict(row)
-            details = item.pop("details")
-            item.update(json.loads(details) if details else {})
-            item.pop("id")
-            out.append(item)
+            details = row.pop("details")
+            row.update(json.loads(details) if details else {})
+            row.pop("id")
+            row.pop("console")
+            out.append(row)
         return out
 
     def counts(self) -> dict[str, int]:
-        db = self._db()
+        where, params = _where(self._mine)
         return {
-            "runs": int(db.execute("SELECT count(*) FROM runs").fetchone()[0]),
-            "moves": int(db.execute("SELECT count(*) FROM moves").fetchone()[0]),
+            table: int(self._rows(f"SELECT count(*) AS n FROM {table} {where}", params)[0]["n"])
+            for table in ("runs", "moves")
         }
 
+    def _page(self, table: str, where: str, order: str) -> str:
+        """One page of the rows where asks for, in order. In SQLite the page is found on the
+        (order) index alone and only its rows are read, so a deep offset does not read every
+        row before it; PostgreSQL plans that itself."""
+        if self.postgres:
+            return f"SELECT * FROM {table} {where} ORDER BY {order} LIMIT ? OFFSET ?"
+        return (
+            f"SELECT * FROM {table} WHERE rowid IN (SELECT rowid FROM {table} {where}"
+            f" ORDER BY {order} LIMIT ? OFFSET ?) ORDER BY {order}"
+        )
 
-def _where(*conditions: tuple[str, Any]) -> tuple[str, tuple[Any, ...]]:
-    """A WHERE clause of the conditions whose value is given (None: not asked for)."""
-    used = [(sql, value) for sql, value in conditions if value is not None]
+
+def _where(*conditions: str | tuple[str, Any]) -> tuple[str, tuple[Any, ...]]:
+    """A WHERE clause of the conditions: a text holds always, (text, value) when the value is
+    given (None: not asked for)."""
+    used = [c if isinstance(c, tuple) else (c, ()) for c in conditions]
+    used = [(sql, value) for sql, value in used if value is not None]
     if not used:
         return "", ()
-    return "WHERE " + " AND ".join(sql for sql, _ in used), tuple(v for _, v in used)
-
-
-def _page(table: str, where: str, order: str) -> str:
-    """One page of the rows where asks for, in order: the page is found on the (order) index
-    alone and only its rows are read, so a deep offset does not read every row before it."""
-    return (
-        f"SELECT * FROM {table} WHERE rowid IN (SELECT rowid FROM {table} {where}"
-        f" ORDER BY {order} LIMIT ? OFFSET ?) ORDER BY {order}"
-    )
+    params = tuple(v for _, v in used if v != ())
+    return "WHERE " + " AND ".join(sql for sql, _ in used), params
 
 
 def _statements(script: str) -> list[str]:

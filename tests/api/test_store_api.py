@@ -1,13 +1,17 @@
-"""The store as a lab uses it over the API: the audit log asked by command and client, and
+"""The store as a lab uses it over the API: the audit log asked by command and client;
 retention set at run time dropping the oldest runs' telemetry while the index of runs and moves
-and the audit log stay; the space used on /health and in the config."""
+and the audit log stay, the space used on /health; the index in a real PostgreSQL server."""
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from pathlib import Path
 
 import httpx
+import psycopg
 
+from backend.benchmarks.harness import Process, cli
 from tests.api.conftest import CLIENT_ID, Server, move_and_settle
 
 
@@ -78,3 +82,35 @@ def test_retention_set_at_run_time_drops_the_oldest_telemetry_and_keeps_the_inde
         assert entries[-1]["changes"] == {"retention_max_mb": keep_mb}
         # 0: no limit again.
         assert api.patch("/config", json={"retention_max_mb": 0}).json()["retention_max_mb"] is None
+
+
+def test_a_console_keeps_its_index_in_postgresql_and_finds_it_after_a_restart(
+    start_server: Callable[..., Server], tmp_path: Path, postgres_db: str
+) -> None:
+    """serve --store postgresql://...: moves and the audit log in a real PostgreSQL server,
+    each row naming the console; a restart on another data directory finds them there."""
+    first = start_server(tmp_path / "a", "--store", postgres_db, "--console-name", "lab-a")
+    assert f"index: {postgres_db}" in first.log()
+    with first.client() as api:
+        move_and_settle(api, target_um=222.0)
+        assert api.get("/axes/x/diagnostics").json()["store"] == postgres_db
+    first.terminate()
+    again = start_server(tmp_path / "b", "--store", postgres_db, "--console-name", "lab-a")
+    with again.client() as api:
+        assert [m["target_um"] for m in api.get("/moves").json()] == [222.0]
+        assert any(e["command"] == "move" for e in api.get("/audit").json())
+    with psycopg.connect(postgres_db) as db:
+        rows = db.execute("SELECT console, axis, target_um FROM moves").fetchall()
+    assert rows == [("lab-a", "x", 222.0)]
+
+
+def test_a_store_that_cannot_be_reached_stops_the_start_naming_it_without_its_password(
+    tmp_path: Path,
+) -> None:
+    url = "postgresql://piezo:hunter2@127.0.0.1:1/lab"
+    proc = Process(cli("serve", "--port", "0", "--data-dir", str(tmp_path), "--store", url))
+    status = proc.wait(60)
+    stderr = "".join(proc.stderr)
+    assert status == 2, stderr
+    assert "the store cannot be used" in stderr and "127.0.0.1:1" in stderr, stderr
+    assert "hunter2" not in stderr
