@@ -197,7 +197,12 @@ def _serve(args: argparse.Namespace) -> int:
     from backend.api.app import Settings, create_app
     from backend.api.hub import PING_INTERVAL_S, PING_TIMEOUT_S
     from backend.api.wsinput import MAX_FRAME_BYTES
-    from backend.runtime.console_config import AxisSpec, ConfigError, load_console_config
+    from backend.runtime.console_config import (
+        AxisSpec,
+        ConfigError,
+        load_console_config,
+        load_store_settings,
+    )
     from backend.runtime.loopproc import LoopStartError
     from backend.runtime.recorder import Retention
     from backend.runtime.service import ConsoleService
@@ -228,7 +233,9 @@ def _serve(args: argparse.Namespace) -> int:
                     "in the config file"
                 )
             axes = load_console_config(args.config, horizon_ms=args.horizon_ms)
+            stored = load_store_settings(args.config)
         else:
+            stored = {}
             axes = [
                 AxisSpec.build(
                     "x", args.stage or "sim", args.plant, args.seed, args.horizon_ms, where="--"
@@ -252,17 +259,19 @@ def _serve(args: argparse.Namespace) -> int:
         sock.bind((args.host, args.port))
     except OSError as exc:
         raise _UsageError(f"cannot listen on {args.host}:{args.port}: {exc.strerror}") from None
-    store_url = args.store or os.environ.get("PIEZO_CONSOLE_STORE") or None
+    store_url = args.store or os.environ.get("PIEZO_CONSOLE_STORE") or stored.get("url")
+    keep_mb = args.keep_mb if args.keep_mb is not None else stored.get("keep_mb", 0.0)
+    keep_days = args.keep_days if args.keep_days is not None else stored.get("keep_days", 0.0)
     try:
         service = ConsoleService(
             axes,
             data_dir,
             rt_priority=args.rt_priority or None,
             retention=Retention(
-                max_bytes=round(args.keep_mb * 1e6) if args.keep_mb else None,
-                max_age_s=args.keep_days * 86_400.0 if args.keep_days else None,
+                max_bytes=round(keep_mb * 1e6) if keep_mb else None,
+                max_age_s=keep_days * 86_400.0 if keep_days else None,
             ),
-            store=StoreSpec(store_url, args.console_name),
+            store=StoreSpec(store_url, args.console_name or stored.get("console_name")),
         )
     except StoreError as exc:
         sock.close()
@@ -472,17 +481,19 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--keep-mb",
         type=_non_negative,
-        default=0.0,
+        default=None,
         metavar="MB",
-        help="MB of recorded telemetry kept, oldest runs dropped first (default 0: no limit; "
-        "the index of runs and moves and the audit log are always kept)",
+        help="MB of recorded telemetry kept, oldest runs dropped first (default: console.toml's "
+        "[store] keep_mb, else 0: no limit; the index of runs and moves and the audit log are "
+        "always kept)",
     )
     serve.add_argument(
         "--keep-days",
         type=_non_negative,
-        default=0.0,
+        default=None,
         metavar="DAYS",
-        help="days a run's telemetry is kept (default 0: no limit)",
+        help="days a run's telemetry is kept (default: console.toml's [store] keep_days, else "
+        "0: no limit)",
     )
     serve.add_argument(
         "--token", help="bearer token every request but /health needs (or PIEZO_CONSOLE_TOKEN)"

@@ -7,6 +7,11 @@ given.
     stage = "sim"
     plant = "heavy.toml"             # a plant parameter file, relative to console.toml
     soft_min_um = 10.0               # limits, tolerance_nm, controller, seed, ...
+    [store]                          # optional; the command line's flags win
+    keep_mb = 5000                   # retention: MB of telemetry, days (0: no limit)
+    keep_days = 90
+    url = "postgresql://..."         # the index in PostgreSQL (default: SQLite)
+    console_name = "bench-3"
 
 Every mistake is a `ConfigError` naming the key (`axes.y.soft_min_um`) and what is allowed; the
 console does not start on a file it does not fully understand.
@@ -45,6 +50,15 @@ AXIS_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
     "move_timeout_s": ((int, float), "s, 0.1..600"),
     "following_error_um": ((int, float), "um, 1..1000"),
     "controller": (str, " or ".join(CONTROLLER_NAMES)),
+}
+
+
+# The [store] table: key: (type, meaning shown in errors).
+STORE_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
+    "keep_mb": ((int, float), "MB of telemetry kept, 0 or more (0: no limit)"),
+    "keep_days": ((int, float), "days telemetry is kept, 0 or more (0: no limit)"),
+    "url": (str, '"postgresql://user:password@host:port/db"'),
+    "console_name": (str, "this console's name in a shared store"),
 }
 
 
@@ -157,24 +171,48 @@ def _endpoint(url: str) -> str | None:
     return None
 
 
-def load_console_config(path: str | Path, horizon_ms: int | None = None) -> list[AxisSpec]:
-    """The axes of a console.toml, in the order the file gives them."""
-    path = Path(path)
+def _read(path: Path) -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"--config {path}: {exc.strerror}") from None
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         twice = re.match(r"Cannot declare \((.*)\) twice", str(exc))
         if twice:  # a table declared twice: name it as the file spells it
             name = ".".join(part.strip(" '\"") for part in twice.group(1).split(","))
             raise ConfigError(f"{path}: {name} is given twice ({exc})") from None
         raise ConfigError(f"--config {path}: {exc}") from None
+
+
+def load_store_settings(path: str | Path) -> dict[str, Any]:
+    """The [store] table of a console.toml (keep_mb, keep_days, url, console_name), checked;
+    empty when there is none."""
+    path = Path(path)
+    table = _read(path).get("store", {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: store must be a table ([store])")
+    for key, value in table.items():
+        if key not in STORE_KEYS:
+            raise ConfigError(f"{path}: unknown key store.{key} (known: {', '.join(STORE_KEYS)})")
+        kind, meaning = STORE_KEYS[key]
+        if isinstance(value, bool) or not isinstance(value, kind):
+            raise ConfigError(f"{path}: store.{key} must be {meaning}, got {value!r}")
+        if isinstance(value, (int, float)) and not 0.0 <= value < math.inf:
+            raise ConfigError(f"{path}: store.{key} must be {meaning}, got {value!r}")
+    return dict(table)
+
+
+def load_console_config(path: str | Path, horizon_ms: int | None = None) -> list[AxisSpec]:
+    """The axes of a console.toml, in the order the file gives them."""
+    path = Path(path)
+    data = _read(path)
     for key in data:
-        if key != "axes":
-            raise ConfigError(f"{path}: unknown key {key!r} (give [axes.NAME] tables)")
+        if key not in ("axes", "store"):
+            raise ConfigError(
+                f"{path}: unknown key {key!r} (give [axes.NAME] tables, and a [store] table)"
+            )
     axes = data.get("axes")
     if not isinstance(axes, dict) or not axes:
         raise ConfigError(f"{path}: no axes (give one table per axis: [axes.x], [axes.y], ...)")

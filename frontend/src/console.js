@@ -246,6 +246,16 @@ async function pollState() {
 }
 setInterval(pollState, 200);
 
+async function pollStorage() {  // the recorded telemetry the data directory holds
+  try {
+    const h = await api("GET", "/health");
+    const mb = h.telemetry_mb;
+    if (mb !== undefined) $("storage").textContent = mb < 1 ? `${Math.round(mb * 1000)} kB` : `${mb.toFixed(1)} MB`;
+  } catch (_) { /* the connection indicator says it */ }
+}
+pollStorage();
+setInterval(pollStorage, 5000);
+
 function render() {
   const s = latest;
   if (s) {

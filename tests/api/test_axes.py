@@ -89,6 +89,8 @@ def _serve_exit(tmp_path: Path, toml: str, *files: tuple[str, str]) -> tuple[int
         ('[axes.x]\ncontroller = "fast"\n', "axes.x.controller"),
         ('[axes.X]\nstage = "sim"\n', "axes.X"),
         ("[axes]\n", "no axes"),
+        ("[axes.x]\n[store]\nkeep_mb = -1\n", "store.keep_mb"),
+        ("[axes.x]\n[store]\nkeep = 5\n", "store.keep"),
     ],
     ids=[
         "unknown key",
@@ -99,6 +101,8 @@ def _serve_exit(tmp_path: Path, toml: str, *files: tuple[str, str]) -> tuple[int
         "controller",
         "bad name",
         "empty",
+        "negative retention",
+        "unknown store key",
     ],
 )
 def test_a_bad_console_toml_exits_2_naming_the_key(tmp_path: Path, toml: str, named: str) -> None:

@@ -114,3 +114,25 @@ def test_a_store_that_cannot_be_reached_stops_the_start_naming_it_without_its_pa
     assert status == 2, stderr
     assert "the store cannot be used" in stderr and "127.0.0.1:1" in stderr, stderr
     assert "hunter2" not in stderr
+
+
+def test_retention_and_the_store_come_from_console_toml(
+    start_server: Callable[..., Server], tmp_path: Path, postgres_db: str
+) -> None:
+    config = tmp_path / "console.toml"
+    config.write_text(
+        f'[axes.x]\nstage = "sim"\n[store]\nkeep_mb = 0.5\nkeep_days = 30\n'
+        f'url = "{postgres_db}"\nconsole_name = "from-toml"\n',
+        encoding="utf-8",
+    )
+    server = start_server(tmp_path / "data", "--config", str(config))
+    with server.client() as api:
+        config_view = api.get("/config").json()
+        assert (config_view["retention_max_mb"], config_view["retention_max_days"]) == (0.5, 30)
+        move_and_settle(api, target_um=50.0)
+        deadline = time.monotonic() + 3.0
+        with psycopg.connect(postgres_db, autocommit=True) as db:
+            while not (rows := db.execute("SELECT console FROM moves").fetchall()):
+                assert time.monotonic() < deadline, "the move never reached the index"
+                time.sleep(0.1)
+        assert rows == [("from-toml",)]

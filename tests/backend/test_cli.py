@@ -10,12 +10,12 @@ from pathlib import Path
 import pytest
 
 
-def run(*args: str) -> subprocess.CompletedProcess[str]:
+def run(*args: str, timeout_s: float = 120) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "backend.cli", *args],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=timeout_s,
         check=False,
     )
 
@@ -104,28 +104,8 @@ def test_bench_server_drives_every_axis_with_moves_the_console_accepts() -> None
 
 
 def test_bench_realtime_moves_a_board_on_its_own_clock_and_shows_the_stall() -> None:
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "backend.cli",
-            "bench",
-            "realtime",
-            "--minutes",
-            "0.1",
-            "--hogs",
-            "0",
-            "--clients",
-            "2",
-            "--lockstep-moves",
-            "2",
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
+    realtime = ("bench", "realtime", "--minutes", "0.1", "--hogs", "0", "--clients", "2")
+    done = run(*realtime, "--lockstep-moves", "2", "--json", timeout_s=300)
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout)
     rt = result["realtime"]
@@ -156,24 +136,7 @@ def test_bench_store_measures_a_small_store_and_its_queries_find_what_they_ask()
 
 
 def test_bench_soak_keeps_the_store_consistent_and_a_killed_server_loses_under_a_second() -> None:
-    done = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "backend.cli",
-            "bench",
-            "soak",
-            "--minutes",
-            "0.5",
-            "--clients",
-            "2",
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
+    done = run("bench", "soak", "--minutes", "0.5", "--clients", "2", "--json", timeout_s=300)
     assert done.returncode == 0, done.stderr
     result = json.loads(done.stdout)
     store = result["store"]

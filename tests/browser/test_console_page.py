@@ -91,6 +91,12 @@ def test_move_to_a_target_settles_and_holds(console: Console) -> None:
         assert abs(float(s["error-readout"])) <= 10, f"error beyond +/-10 nm while holding: {s}"
     expect(console.testid("message")).to_have_text("")
     console.screenshot("holding")
+    # The move was recorded: the page shows the space its telemetry takes (from /health).
+    console.wait_for(
+        "(r) => /^[1-9][0-9]* kB$|^[0-9.]+ MB$/.test(r('storage-used'))",
+        "the recorded telemetry's size on the page",
+        10.0,
+    )
 
 
 # --- 3 -------------------------------------------------------------------------------------------
