@@ -247,6 +247,9 @@ class PastMove(BaseModel):
     settle_s: float | None
     final_error_nm: float | None
     metrics: dict[str, Any] | None
+    run_id: str | None = Field(
+        None, description="the run that recorded it (its telemetry: /runs/{run_id}/...)"
+    )
 
 
 class Scene(BaseModel):

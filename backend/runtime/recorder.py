@@ -38,8 +38,15 @@ class _Stream:
         self.next_seq = ring.next_seq
         self.run: dict[str, Any] | None = None
         self.journal: runfiles.Journal | None = None
+        self.last_run: tuple[str, int] | None = None  # the latest run's id and first sample
         self.rest = 0
         self.tolerance_m = 10e-9
+
+    def run_of(self, end_seq: int) -> str | None:
+        """The run that recorded a move that ended at end_seq: the latest, if it began before
+        the move ended (a run begins at the move's first moving sample); None: none did."""
+        last = self.last_run
+        return last[0] if last is not None and 0 <= last[1] <= end_seq else None
 
     def step(self) -> None:
         first, cols = self.ring.read(self.next_seq)
@@ -92,6 +99,7 @@ class _Stream:
             "samples": 0,
         }
         self.recorder.store.run_started(self.run)
+        self.last_run = (run_id, seq)
         self.journal = runfiles.Journal(folder)
         self.rest = 0
 
@@ -235,7 +243,9 @@ class Recorder:
                 except queue.Empty:
                     break
                 self._metrics(move)
-                self.store.move_finished(move.as_dict(), move.received_wall)
+                owner = self._streams.get(move.axis)
+                run_id = owner.run_of(move.end_seq) if owner is not None else None
+                self.store.move_finished(move.as_dict(), move.received_wall, run_id)
         now = time.monotonic()
         if now >= self._retention_due:
             self._retention_due = now + RETENTION_PERIOD_S

@@ -73,6 +73,8 @@ MIGRATIONS = (
     ALTER TABLE runs ADD COLUMN dropped_wall REAL;
     ALTER TABLE runs ADD COLUMN console TEXT NOT NULL DEFAULT '';
     ALTER TABLE moves ADD COLUMN console TEXT NOT NULL DEFAULT '';
+    ALTER TABLE moves ADD COLUMN run_id TEXT;
+    CREATE INDEX moves_run ON moves (run_id);
     CREATE TABLE audit (
         id INTEGER PRIMARY KEY,
         console TEXT NOT NULL,
@@ -128,8 +130,10 @@ PG_MIGRATIONS = (
         settle_s DOUBLE PRECISION,
         final_error_nm DOUBLE PRECISION,
         metrics TEXT,
+        run_id TEXT,
         PRIMARY KEY (console, axis, move_id, received_wall)
     );
+    CREATE INDEX moves_run ON moves (console, run_id);
     CREATE INDEX moves_order ON moves (console, received_wall, move_id);
     CREATE INDEX moves_target ON moves (console, target_um);
     CREATE INDEX moves_settle ON moves (console, settle_s);
@@ -168,6 +172,12 @@ class RunQuery:
     status: str | None = None
     since_wall: float | None = None  # started at or after, s since the epoch
     until_wall: float | None = None  # started before
+    # Runs with a move that matches all of these (None: not asked for).
+    outcome: str | None = None  # the move's status: settled, stopped, failed, superseded
+    target_min_um: float | None = None
+    target_max_um: float | None = None
+    settle_min_s: float | None = None
+    settle_max_s: float | None = None
     limit: int = 1000
     offset: int = 0
 
@@ -435,12 +445,23 @@ class Store:
         self._update_run("dropped_wall = ?, bytes = 0", (when_wall,), run_id)
 
     def runs(self, q: RunQuery) -> list[dict[str, Any]]:
+        moves, move_params = _where(
+            "m.run_id = runs.run_id",
+            ("m.console = ?", self.console if self.postgres else None),
+            ("m.status = ?", q.outcome),
+            ("m.target_um >= ?", q.target_min_um),
+            ("m.target_um <= ?", q.target_max_um),
+            ("m.settle_s >= ?", q.settle_min_s),
+            ("m.settle_s <= ?", q.settle_max_s),
+        )
+        asked = len(move_params) > int(self.postgres)  # more than the console's name
         where, params = _where(
             self._mine,
             ("axis = ?", q.axis),
             ("status = ?", q.status),
             ("started_wall >= ?", q.since_wall),
             ("started_wall < ?", q.until_wall),
+            (f"EXISTS (SELECT 1 FROM moves m {moves})", move_params if asked else None),
         )
         rows = self._rows(
             self._page("runs", where, "started_wall, run_id"),
@@ -465,7 +486,10 @@ class Store:
         return int(row["kept"] or 0)
 
     # --- moves -------------------------------------------------------------------------------
-    def move_finished(self, move: dict[str, Any], received_wall: float) -> None:
+    def move_finished(
+        self, move: dict[str, Any], received_wall: float, run_id: str | None = None
+    ) -> None:
+        """A finished move with its metrics; run_id, the run that recorded it (if one did)."""
         metrics = move.get("metrics") or {}
         key = (
             "console, axis, move_id, received_wall"
@@ -474,8 +498,8 @@ class Store:
         )
         self._write(
             "INSERT INTO moves (console, move_id, axis, received_wall, status, target_um,"
-            " start_um, client, reason, settle_s, final_error_nm, metrics)"
-            f" VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT ({key}) DO UPDATE SET"
+            " start_um, client, reason, settle_s, final_error_nm, metrics, run_id)"
+            f" VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT ({key}) DO UPDATE SET"
             " status = excluded.status, reason = excluded.reason, settle_s = excluded.settle_s,"
             " final_error_nm = excluded.final_error_nm, metrics = excluded.metrics",
             (
@@ -491,6 +515,7 @@ class Store:
                 metrics.get("settle_s"),
                 metrics.get("final_error_nm"),
                 json.dumps(metrics) if metrics else None,
+                run_id,
             ),
         )
 
@@ -605,13 +630,15 @@ class Store:
 
 def _where(*conditions: str | tuple[str, Any]) -> tuple[str, tuple[Any, ...]]:
     """A WHERE clause of the conditions: a text holds always, (text, value) when the value is
-    given (None: not asked for)."""
+    given (None: not asked for; a tuple: the parameters of a condition with several)."""
     used = [c if isinstance(c, tuple) else (c, ()) for c in conditions]
     used = [(sql, value) for sql, value in used if value is not None]
     if not used:
         return "", ()
-    params = tuple(v for _, v in used if v != ())
-    return "WHERE " + " AND ".join(sql for sql, _ in used), params
+    params: list[Any] = []
+    for _, value in used:  # a tuple: the parameters of a condition with several (or none)
+        params.extend(value if isinstance(value, tuple) else (value,))
+    return "WHERE " + " AND ".join(sql for sql, _ in used), tuple(params)
 
 
 def _statements(script: str) -> list[str]:

@@ -20,7 +20,9 @@ from tests.api.conftest import Server, get_state
 
 CONFIG = Path(__file__).with_name("schemathesis.toml")
 SEED = 20261215
-EXAMPLES = 100  # per operation and phase: about 2,700 requests, 20 s
+# Per operation and phase. With the token: about 4,300 requests in 80 s on an idle 2-core VM
+# (100 gave 6,000 in 118 s, too near the 170 s budget once the store's routes came).
+EXAMPLES = 60
 SUMMARY = re.compile(r"(\d+) generated, (\d+) passed")
 TOKEN = "fuzz-token"
 

@@ -136,3 +136,21 @@ def test_retention_and_the_store_come_from_console_toml(
                 assert time.monotonic() < deadline, "the move never reached the index"
                 time.sleep(0.1)
         assert rows == [("from-toml",)]
+
+
+def test_each_move_names_its_run_and_runs_are_found_by_their_moves(server: Server) -> None:
+    with server.client() as api:
+        for target in (100.0, 300.0):
+            move_and_settle(api, target_um=target)
+            time.sleep(1.2)  # its run ends a second after the stage is back at rest
+        _runs_finished(api, 2)
+        moves = api.get("/moves").json()
+        assert [m["target_um"] for m in moves] == [100.0, 300.0]
+        assert all(m["run_id"] for m in moves) and moves[0]["run_id"] != moves[1]["run_id"]
+        found = api.get("/runs", params={"target_min_um": 299, "target_max_um": 301}).json()
+        assert [r["run_id"] for r in found] == [moves[1]["run_id"]]
+        telemetry = api.get(f"/runs/{found[0]['run_id']}/telemetry.csv").text
+        assert ",300.00000," in telemetry  # that run recorded the move to 300 um
+        assert api.get("/runs", params={"outcome": "failed"}).json() == []
+        bad = api.get("/runs", params={"outcome": "lost"})
+        assert bad.status_code == 422 and "outcome" in bad.text

@@ -158,3 +158,41 @@ def test_the_audit_log_is_indexed_once_and_a_half_written_line_waits(tmp_path: P
     assert [e["target_um"] for e in alice] == [10.0, 30.0]
     assert len(store.audit(AuditQuery(limit=2, offset=4))) == 2
     log.close()
+
+
+def _runs_with_moves(store: Store) -> None:
+    """Three runs: r1 a slow move to 400 um, r2 a fast one to 400 um, r3 a failed one to 50."""
+    for k, (target, settle, status) in enumerate(
+        ((400.0, 0.45, "settled"), (400.0, 0.2, "settled"), (50.0, None, "failed"))
+    ):
+        run_id = f"20261217-10000{k}-00{k + 1}"
+        store.run_started(
+            {
+                "run_id": run_id,
+                "axis": "x",
+                "started_wall": 1.8e9 + 10 * k,
+                "started_stage_s": 0.0,
+                "first_seq": 0,
+                "samples": 0,
+            }
+        )
+        store.move_finished(_move(k * 2 + 1, target, settle, status), 1.8e9 + 10 * k, run_id)
+
+
+def check_runs_found_by_their_moves(store: Store) -> None:
+    _runs_with_moves(store)
+
+    def ids(**asked: object) -> list[str]:
+        return [r["run_id"][-3:] for r in store.runs(RunQuery(**asked))]  # type: ignore[arg-type]
+
+    assert ids() == ["001", "002", "003"]
+    assert ids(target_min_um=399.0, target_max_um=401.0, settle_min_s=0.3) == ["001"]
+    assert ids(target_min_um=399.0, target_max_um=401.0) == ["001", "002"]
+    assert ids(outcome="failed") == ["003"]
+    assert ids(outcome="failed", target_min_um=399.0) == []
+    assert ids(settle_max_s=0.3, since_wall=1.8e9 + 5) == ["002"]
+    assert [m["run_id"][-3:] for m in store.moves(MoveQuery())] == ["001", "002", "003"]
+
+
+def test_runs_are_found_by_the_moves_they_recorded(tmp_path: Path) -> None:
+    check_runs_found_by_their_moves(Store(tmp_path))

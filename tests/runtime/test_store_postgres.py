@@ -120,3 +120,15 @@ def _spec(url: str, console: str):
     from backend.runtime.store import StoreSpec
 
     return StoreSpec(url, console)
+
+
+def test_runs_are_found_by_the_moves_they_recorded_in_postgres_too(
+    postgres_db: str, tmp_path: Path, opened: Callable[..., Store]
+) -> None:
+    from tests.runtime.test_store import check_runs_found_by_their_moves
+
+    other = opened(tmp_path / "b", postgres_db, console="bench-2")
+    other.move_finished(_move(9, 400.0, 0.9), 1.8e9, "20261217-100000-001")  # same run id
+    mine = opened(tmp_path / "a", postgres_db, console="bench-1")
+    check_runs_found_by_their_moves(mine)
+    assert mine.runs(RunQuery(settle_min_s=0.8)) == []  # that slow move is bench-2's

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path as PathType
-from typing import Any
+from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Path, Query, status
 from fastapi.responses import Response, StreamingResponse
@@ -18,6 +18,23 @@ files = APIRouter(tags=["runs"])  # a run's data, by its id (of whichever axis)
 RUN_ID = re.compile(r"^[0-9]{8}-[0-9]{6}-[0-9]{3,}$")
 
 
+# The query parameters of the lists, each declared once.
+Since = Annotated[
+    float | None, Query(ge=0.0, le=1e11, description="at or after, s since the epoch")
+]
+Until = Annotated[float | None, Query(ge=0.0, le=1e11, description="before, s since the epoch")]
+TargetMin = Annotated[
+    float | None, Query(ge=-1e6, le=1e6, description="a move's target at or above, um")
+]
+TargetMax = Annotated[
+    float | None, Query(ge=-1e6, le=1e6, description="a move's target at or below, um")
+]
+SettleMin = Annotated[float | None, Query(ge=0.0, le=1e6, description="settled in >= s")]
+SettleMax = Annotated[float | None, Query(ge=0.0, le=1e6, description="settled in <= s")]
+Offset = Annotated[int, Query(ge=0, le=10**9, description="skip this many (paging)")]
+OUTCOMES = "^(settled|stopped|failed|superseded)$"
+
+
 @router.get("/runs", dependencies=[ReadDep], response_model=list[RunInfo], responses=responses(422))
 def runs(
     service: ServiceDep,
@@ -28,19 +45,35 @@ def runs(
         pattern="^(recording|complete|interrupted)$",
         description="only runs in this status",
     ),
-    since: float | None = Query(
-        None, ge=0.0, le=1e11, description="started at or after, s since epoch"
-    ),
-    until: float | None = Query(
-        None, ge=0.0, le=1e11, description="started before, s since the epoch"
-    ),
+    since: Since = None,
+    until: Until = None,
+    outcome: str | None = Query(None, pattern=OUTCOMES, description="a move's outcome"),
+    target_min_um: TargetMin = None,
+    target_max_um: TargetMax = None,
+    settle_min_s: SettleMin = None,
+    settle_max_s: SettleMax = None,
     limit: int = Query(1000, ge=1, le=MAX_PAGE, description="at most this many"),
-    offset: int = Query(0, ge=0, le=10**9, description="skip this many (paging)"),
+    offset: Offset = 0,
 ) -> list[dict[str, Any]]:
-    """Recorded motion (of every axis, or of the axis in the path), oldest first: "recording"
-    while it is, "complete", or "interrupted" (the server stopped before the run ended: a
-    crash or a kill; so marked at the next start)."""
-    return service.runs(RunQuery(axis, status_, since, until, limit, offset))
+    """Recorded motion (of every axis, or of the axis in the path), oldest first by start:
+    "recording" while it is, "complete", or "interrupted" (the server stopped before the run
+    ended: a crash or a kill; so marked at the next start). The move filters (outcome, target,
+    settle time) keep the runs that recorded a move matching all of them."""
+    return service.runs(
+        RunQuery(
+            axis,
+            status_,
+            since,
+            until,
+            outcome,
+            target_min_um,
+            target_max_um,
+            settle_min_s,
+            settle_max_s,
+            limit,
+            offset,
+        )
+    )
 
 
 @router.get(
@@ -49,31 +82,19 @@ def runs(
 def past_moves(
     service: ServiceDep,
     axis: AxisDep,
-    status_: str | None = Query(
-        None,
-        alias="status",
-        pattern="^(settled|stopped|failed|superseded)$",
-        description="the outcome",
-    ),
-    since: float | None = Query(
-        None, ge=0.0, le=1e11, description="received at or after, s since epoch"
-    ),
-    until: float | None = Query(
-        None, ge=0.0, le=1e11, description="received before, s since the epoch"
-    ),
-    target_min_um: float | None = Query(
-        None, ge=-1e6, le=1e6, description="target at or above, um"
-    ),
-    target_max_um: float | None = Query(
-        None, ge=-1e6, le=1e6, description="target at or below, um"
-    ),
-    settle_min_s: float | None = Query(None, ge=0.0, le=1e6, description="settled in >= s"),
-    settle_max_s: float | None = Query(None, ge=0.0, le=1e6, description="settled in <= s"),
+    status_: str | None = Query(None, alias="status", pattern=OUTCOMES, description="the outcome"),
+    since: Since = None,
+    until: Until = None,
+    target_min_um: TargetMin = None,
+    target_max_um: TargetMax = None,
+    settle_min_s: SettleMin = None,
+    settle_max_s: SettleMax = None,
     limit: int = Query(100, ge=1, le=MAX_PAGE, description="at most this many"),
-    offset: int = Query(0, ge=0, le=10**9, description="skip this many (paging)"),
+    offset: Offset = 0,
 ) -> list[dict[str, Any]]:
     """Finished moves with their metrics (of every axis, or of the axis in the path), oldest
-    first, kept across restarts: e.g. `?target_min_um=399&target_max_um=401&settle_min_s=0.3
+    first by when they were received, kept across restarts, each with the run that recorded it
+    (`run_id`: its telemetry): e.g. `?target_min_um=399&target_max_um=401&settle_min_s=0.3
     &since=...` for every move to 400 um since then that took longer than 0.3 s."""
     return service.past_moves(
         MoveQuery(
