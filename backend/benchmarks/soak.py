@@ -9,9 +9,9 @@ Then:
   telemetry is on disk with the samples the index says it has, and every line of the audit log
   parses and is in the audit index;
 - **bytes per recorded hour**: telemetry on disk over the run's length;
-- **a SIGKILL mid-move**: the server killed 0.1 s into a move and started again on the same
-  data directory: the run is listed as interrupted, and its telemetry ends no more than this
-  much before the last state the script saw.
+- **a SIGKILL mid-move**: the server killed 0.8 s into a 200 um/s jog and started again on
+  the same data directory: the run is listed as interrupted, and its telemetry ends no more
+  than this much before the last state the script saw.
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ from backend.benchmarks.server import _client
 
 MOVE_EVERY_S = 1.5
 WARM_S = 30.0
+KILL_AFTER_RENEWALS = 4  # 0.8 s into a 200 um/s jog
 
 
 def _rss_mb(pid: int) -> float:
@@ -131,21 +132,25 @@ def _consistency(console: Console) -> dict[str, Any]:
 
 
 def _killed_mid_move(data_dir: Path) -> dict[str, Any]:
+    """A jog is the motion killed: it lasts as long as it is renewed, so the server surely dies
+    in motion with its run open (a move of a few hundred um is over in about 0.2 s, which is
+    the recorder's period: killed that early, its run had not been written at all)."""
     console = Console(data_dir, "--no-viser")
     with httpx.Client(base_url=f"{console.base_url}/api/v1", timeout=10.0) as http:
         before = {r["run_id"] for r in _all(http, "/runs")}
         http.headers[LEASE_HEADER] = http.post("/lease").json()["lease_token"]
         http.post("/move", json={"target_um": 30.0})
         time.sleep(1.5)
-        http.post("/move", json={"target_um": 470.0})
-        time.sleep(0.1)  # mid-move
+        for _ in range(KILL_AFTER_RENEWALS):
+            http.post("/jog/continuous", json={"velocity_um_s": 200.0}).raise_for_status()
+            time.sleep(0.2)
         last = http.get("/state").json()
         console.kill()
     again = Console(data_dir, "--no-viser")
     try:
         with httpx.Client(base_url=f"{again.base_url}/api/v1", timeout=10.0) as http:
             runs = [r for r in _all(http, "/runs") if r["run_id"] not in before]
-            cut = runs[-1]
+            cut = max(runs, key=lambda r: r["started_wall"])
             table = pq.read_table(
                 io.BytesIO(http.get(f"/runs/{cut['run_id']}/telemetry.parquet").content)
             )
@@ -153,6 +158,8 @@ def _killed_mid_move(data_dir: Path) -> dict[str, Any]:
         again.terminate()
     recorded_until = float(table.column("t_s").to_numpy()[-1])
     return {
+        "mode_at_kill": last["mode"],
+        "runs_of_this_start": len(runs),
         "status_after_restart": cut["status"],
         "last_state_time_s": last["time_s"],
         "recorded_until_s": recorded_until,
@@ -203,7 +210,8 @@ def format_table(r: dict[str, Any]) -> str:
         f"unreadable, {s['audit_indexed']} indexed",
         f"  telemetry {s['telemetry_mb']:.1f} MB on disk: {r['telemetry_mb_per_hour']:.1f} MB per "
         "hour of this duty",
-        f"SIGKILL 0.1 s into a move, then a restart: run {k['status_after_restart']}, telemetry "
+        f"SIGKILL 0.8 s into a jog (mode {k['mode_at_kill']}), then a restart: run "
+        f"{k['status_after_restart']}, telemetry "
         f"up to {k['lost_s']:.2f} s before the last state seen  [issue: at most 1 s lost]",
     ]
     return "\n".join(lines)

@@ -145,4 +145,5 @@ def test_bench_soak_keeps_the_store_consistent_and_a_killed_server_loses_under_a
     assert store["moves_without_telemetry_count"] == 0, store["moves_without_telemetry"]
     assert store["audit_unreadable"] == 0 and store["audit_indexed"] == store["audit_lines"]
     kill = result["sigkill"]
+    assert kill["mode_at_kill"] == "jogging", kill
     assert kill["status_after_restart"] == "interrupted" and 0 <= kill["lost_s"] <= 1.0, kill
