@@ -373,6 +373,12 @@ class _Calls:
         return (yield _Request("GET", self._at("/state")))
 
     @_Call
+    def diagnostics(self) -> Steps[dict[str, Any]]:
+        """The control loop's timing and health: lateness of each exchange behind its
+        deadline, exchanges that brought more than one reading, the board's link, ..."""
+        return (yield _Request("GET", self._at("/diagnostics")))
+
+    @_Call
     def config(self) -> Steps[dict[str, Any]]:
         """Soft limits (um), tolerance (nm), move timeout (s), following-error limit (um),
         controller, and the sensor's range (um)."""

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from typing import Any
 
+SETTLED_V = 1e-6  # a filter this close to its steady voltage has settled (a DAC step is 0.3 mV)
+
 
 class CoilForcing:
     __slots__ = ("_gain", "_rate", "_state")
@@ -36,6 +38,9 @@ class CoilForcing:
         the last update left the filter (its state is not changed)."""
         state, gain, rate = self._state, self._gain, self._rate
         for k in range(first, count):
+            if abs(steady_v - state) < SETTLED_V:  # the rest of a long horizon: steady_v
+                out[k:count] = min(max(steady_v, -limit_v), limit_v)
+                return
             v = state + gain * (steady_v - state)
             out[k] = min(max(v, -limit_v), limit_v)
             state += (steady_v - state) * rate

@@ -11,6 +11,7 @@ triple-pole response, or a constant-velocity ramp for a continuous jog.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,6 +27,14 @@ HOLD_TICKS = 3  # predictions that keep this tick's drive: the plan's normal tra
 # wherever the model is wrong (one ran out of the sensor's range on a busy VM); one coasting
 # cannot run away, and the console plans the move again from where it is when it is back.
 BLIND_TRACK_TICKS = 15
+# Blind, the plan also predicts how the table moves under it (coil, mass, damping, Coulomb and
+# static friction). Where that speed runs ahead of the reference's by more than this, the plan
+# stops feeding friction forward, so friction brakes the table back to the reference's speed: a
+# stuck table that the held drive broke away (the law at its voltage limit against the stick)
+# otherwise slid on at the speed it lurched to, with the friction fed forward keeping it there:
+# 60 um past the target in 12 ms, out of the sensor's range on a move to 23.45 um.
+BLIND_OVERSPEED_M_S = 0.5e-3
+REST_CURRENT_A = 1e-4  # blind, a table at rest with less current than this: the plan ends in zeros
 # A table that has not broken away at this multiple of the static friction it was expected to
 # have is stuck (a jammed guide, a crash into something): the supervisor faults on it. Expected
 # means the larger of the model's and the learned value: the learned one can dip after a stop
@@ -218,10 +227,11 @@ class RoughMove:
         on its own clock plays them while the console is late). The first HOLD_TICKS keep this
         tick's drive (a plan reaches the board a tick or so after its reading, normally); then
         a servo on the coil model takes the current to the one the reference needs (its mass
-        times acceleration plus damping and the friction learned), and from BLIND_TRACK_TICKS
-        on, or while breaking away, to zero. Open loop in position but
-        bounded in force: a feedback correction replayed blind for tens of ms would throw the
-        table (it did, by hundreds of um)."""
+        times acceleration plus damping and the friction learned, while the table's predicted
+        speed does not run ahead of the reference's), and from BLIND_TRACK_TICKS on, or while
+        breaking away, to zero. Open loop in position but bounded in force: a feedback
+        correction replayed blind for tens of ms would throw the table (it did, by hundreds of
+        um)."""
         m = self._model
         limit = m.vcm_voltage_limit_v
         u0 = float(out[0])
@@ -238,42 +248,59 @@ class RoughMove:
             m.back_emf_vs_per_m,
         )
         tau = max(self._tune.forcing_time_constant_s, dt)
+        mass, damping = m.total_mass_kg, m.damping_ns_per_m
+        # The table's own speed, predicted (`speed`), from the measured one on: the coil's
+        # back-EMF and the friction it meets follow it, not the reference's.
+        friction_scale = self._static_n / m.static_friction_n
+        kinetic = friction_scale * m.coulomb_friction_n
         current, speed = current_a, velocity_m_s
         for _ in range(hold):  # the coil under the held drive
             current += (u0 - r * current - km * speed) * dt / l_h
+            speed = self._table_step(speed, kv * current - damping * speed, kinetic, dt)
         tracking = self._phase == TRACKING
         prof = self._profile
         used_t = self._t - dt  # the sample the last update drove on
-        coast = m.coulomb_friction_n / m.total_mass_kg * dt  # speed friction takes per tick
         # The friction fed forward blind is the one learned on this table, not the model's:
         # 30 % less friction than the model, fed the model's, gains 16 mm/s in 20 ms.
-        friction_scale = self._static_n / m.static_friction_n
         for k in range(hold, count):
-            if k >= BLIND_TRACK_TICKS:
-                speed = (
-                    speed - coast if speed > coast else (speed + coast if speed < -coast else 0.0)
-                )
-                force = 0.0
-            elif tracking:
+            force = 0.0
+            if k >= BLIND_TRACK_TICKS or not tracking:
+                if speed == 0.0 and abs(current) < REST_CURRENT_A:  # at rest, no current:
+                    out[k:count] = 0.0  # the rest of a long horizon is zero drive
+                    break
+            else:
                 prof.sample(used_t + k * dt)
-                speed = prof.v
-                force = m.total_mass_kg * prof.a + m.damping_ns_per_m * prof.v
-                if abs(prof.v) > 0.2 * m.stribeck_velocity_m_per_s:
+                force = mass * prof.a + damping * prof.v
+                ahead = (speed - prof.v) * (1.0 if prof.v >= 0.0 else -1.0)
+                sliding = abs(prof.v) > 0.2 * m.stribeck_velocity_m_per_s
+                braking = prof.a * prof.v < 0.0
+                if sliding and not braking and ahead < BLIND_OVERSPEED_M_S:
                     friction = friction_scale * m.stribeck(abs(prof.v))
                     force += friction if prof.v > 0.0 else -friction
-            else:
-                # Breaking away, nothing is pushed blind: a table that breaks away meanwhile
-                # must stop by itself. At the breakaway thrust it ran 250 um in a 30 ms stall;
-                # at 0.8 of the kinetic friction expected, on a table with 30 % less friction
-                # than the model, 330 um in a 45 ms one.
-                force = 0.0
+            # Breaking away (or beyond BLIND_TRACK_TICKS), nothing is pushed blind: a table
+            # that breaks away meanwhile must stop by itself. At the breakaway thrust it ran
+            # 250 um in a 30 ms stall; at 0.8 of the kinetic friction expected, on a table with
+            # 30 % less friction than the model, 330 um in a 45 ms one.
             wanted = force / kv
             v = r * wanted + km * speed + l_h * (wanted - current) / tau
             v = min(max(v, -limit), limit)
             out[k] = v
             current += (v - r * current - km * speed) * dt / l_h
+            speed = self._table_step(speed, kv * current - damping * speed, kinetic, dt)
         if tracking:
             prof.sample(used_t)
+
+    def _table_step(self, speed: float, push_n: float, kinetic_n: float, dt: float) -> float:
+        """The table's speed a tick on under a thrust (less damping), on Coulomb friction: at
+        rest it stays unless the thrust beats the static friction learned; sliding, friction
+        does not carry it through zero."""
+        if speed == 0.0:
+            if abs(push_n) <= self._static_n:
+                return 0.0
+            return (push_n - math.copysign(kinetic_n, push_n)) / self._model.total_mass_kg * dt
+        mass = self._model.total_mass_kg
+        slowed = speed + (push_n - math.copysign(kinetic_n, speed)) / mass * dt
+        return slowed if slowed * speed > 0.0 else 0.0
 
     def update(
         self, position_m: float, velocity_m_s: float, acceleration_m_s2: float, current_a: float

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
+import numpy as np
 import pytest
 
 from backend.client import ConsoleClient, ConsoleError
@@ -144,10 +145,13 @@ def test_the_compose_demo_builds_comes_up_and_moves_the_stage_within_10_nm(
             assert [s["seq"] for s in samples] == list(
                 range(samples[0]["seq"], samples[0]["seq"] + 50)
             )
-            metrics = console.move(target_um=123.45, timeout_s=30)
-            state = console.state()
-            back = console.move(by_um=-100.0, timeout_s=30)
-            final = console.state()
+            try:
+                metrics = console.move(target_um=123.45, timeout_s=30)
+                state = console.state()
+                back = console.move(by_um=-100.0, timeout_s=30)
+                final = console.state()
+            except ConsoleError as exc:
+                raise AssertionError(f"{exc}\n{fault_evidence(console)}") from exc
         timings["moves"] = time.monotonic() - t0
         assert metrics["settled"] and abs(metrics["final_error_nm"]) <= TOLERANCE_NM, metrics
         assert state["mode"] == "holding" and abs(state["error_nm"]) <= TOLERANCE_NM, state
@@ -183,6 +187,34 @@ def test_the_compose_demo_builds_comes_up_and_moves_the_stage_within_10_nm(
         ConsoleClient(f"http://127.0.0.1:{console_port}", timeout_s=2) as gone,
     ):
         gone.health()
+
+
+def fault_evidence(console: ConsoleClient) -> str:
+    """What a failed move leaves to read, in the failure's message (the volume with the
+    recorded runs is removed with the stack): the loop's diagnostics and, from the last run,
+    the 1 ms samples around the first that left the target's neighbourhood or the sensor."""
+    lines = []
+    try:
+        lines.append(f"diagnostics: {json.dumps(console.diagnostics())}")
+        run = console.latest_run(timeout_s=5)
+        if run is None:
+            return "\n".join([*lines, "no run recorded"])
+        t = console.run_telemetry(run["run_id"])
+    except ConsoleError as exc:
+        return "\n".join([*lines, f"no evidence: {exc}"])
+    names = ("t_s", "target_um", "position_um", "vcm_voltage_v", "coil_current_a", "mode")
+    names = tuple(n for n in names if n in t)
+    position, target = t["position_um"], t["target_um"]
+    faulted = t["mode"] == "fault"
+    beyond = (position - target) * np.sign(target - position[0]) > 5.0  # overshot by 5 um
+    first = int(faulted.argmax()) if faulted.any() else int(beyond.argmax())
+    lines.append(
+        f"run {run['run_id']}: {len(position)} samples, first in fault (or 5 um past its target) at {first}"
+    )
+    lines.append("  ".join(names))
+    for i in range(max(0, first - 60), min(len(position), first + 40)):
+        lines.append("  ".join(str(t[n][i]) for n in names))
+    return "\n".join(lines)
 
 
 def wait_healthy(container: str, env: dict[str, str]) -> str:

@@ -4,6 +4,8 @@ table through a late host on the plan it was sent."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -211,6 +213,33 @@ def test_a_host_silent_mid_move_on_a_table_the_model_gets_wrong_does_not_throw_i
     assert max(in_gap) - in_gap[0] < 150e-6, f"ran {(max(in_gap) - in_gap[0]) * 1e6:.0f} um blind"
     speed_at_end = (in_gap[-1] - in_gap[-6]) / 5e-3
     assert abs(speed_at_end) < 1e-3, f"still moving at {speed_at_end * 1e3:.1f} mm/s"
+    run.until(lambda _s: run.ended(move_id) is not None, 3.0, "the move ended")
+    ended = run.ended(move_id)
+    assert ended is not None and ended.status == "settled", (ended, run.servo.fault)
+
+
+@pytest.mark.parametrize("gap_at_ms", [76, 80, 84])
+def test_a_host_silent_as_a_stuck_table_breaks_away_near_the_sensor_end_does_not_run_it_out(
+    gap_at_ms: int,
+) -> None:
+    """The compose demo's failure on CI: a move from 123.45 back to 23.45 um (33 um from the
+    sensor's lower end) ended "stage fault: sensor out of range". The table sticks near the end
+    of the move, the law pushes at its voltage limit, the table breaks away and lurches; a host
+    silent for 45 ms then left the board playing a plan that fed friction forward along the
+    reference, so the table slid on at the speed it lurched to: to -19 um with the gap 80 ms
+    into the move. Now the blind plan predicts the table's speed and brakes on friction where
+    the reference slows down."""
+    run = BoardRun(start_m=123.45e-6, seed=1)
+    run.settle(123.45e-6)
+    run.ticks(100)
+    silent = range(run.tick + gap_at_ms, run.tick + gap_at_ms + 45)
+    run.late = lambda tick: tick in silent
+    move_id = run.move(23.45e-6)
+    lowest = math.inf
+    for _ in range(gap_at_ms + 400):
+        run.ticks(1)
+        lowest = min(lowest, run.board.sim.true_position_m)
+    assert 23.45e-6 - lowest < 20e-6, f"ran {(23.45e-6 - lowest) * 1e6:.1f} um past the target"
     run.until(lambda _s: run.ended(move_id) is not None, 3.0, "the move ended")
     ended = run.ended(move_id)
     assert ended is not None and ended.status == "settled", (ended, run.servo.fault)
