@@ -508,7 +508,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--horizon-ms",
         type=int,
-        help="a board on its own clock gets this many ms of commands ahead (default 50)",
+        help="a board on its own clock gets this many ms of commands ahead (default 50; 100 where "
+        "the loop did not get real-time priority)",
     )
     serve.add_argument(
         "--rt-priority",
@@ -591,7 +592,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--horizon-ms",
         type=int,
         default=None,
-        help="each board's command horizon, ms (default: the link's, 50 over TCP)",
+        help="each board's command horizon, ms (default: the link's, 50 over TCP; 100 where "
+        "the loop did not get real-time priority)",
     )
     b_rt.set_defaults(run=_bench_realtime)
 

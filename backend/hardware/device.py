@@ -36,6 +36,11 @@ RTT_HISTORY = 1 << 17
 # quarter of the horizon): kept at 50 until that is understood; --horizon-ms sets it.
 TCP_HORIZON_TICKS = 50
 SERIAL_HORIZON_TICKS = 50
+# A console without real-time priority (a user's process, a container) pauses for longer: on a
+# 2-core VM with two CPU hogs beside it, 53 to 93 ms, past the 50 ms horizon (3 faults in 4
+# minutes of the compose demo's moves). Its default horizon is this long instead.
+TCP_HORIZON_TICKS_UNPRIORITISED = 100
+SERIAL_HORIZON_TICKS_UNPRIORITISED = 80  # what 4 Mbaud carries each tick at most
 LINK_PATIENCE_S = 0.2  # a realtime board's link is lost after this long without a reply
 # A realtime tick moves about 330 bytes (READINGS and EXCHANGE with their replies): 4 Mbaud
 # carries it in 0.8 ms. A USB CDC line (or the emulator's pty) ignores the figure.
@@ -58,6 +63,7 @@ class Transport(ABC):
 
     url: str
     default_horizon_ticks = TCP_HORIZON_TICKS  # what the link carries every tick
+    unprioritised_horizon_ticks = TCP_HORIZON_TICKS_UNPRIORITISED  # the host without SCHED_FIFO
 
     @abstractmethod
     def open(self) -> None: ...
@@ -121,6 +127,7 @@ class SerialTransport(Transport):
     """A serial line via pyserial: a device path such as /dev/ttyUSB0 or /dev/pts/3."""
 
     default_horizon_ticks = SERIAL_HORIZON_TICKS
+    unprioritised_horizon_ticks = SERIAL_HORIZON_TICKS_UNPRIORITISED
 
     def __init__(self, path: str, baudrate: int = 0) -> None:
         baudrate = baudrate or DEFAULT_BAUD
@@ -218,10 +225,17 @@ class DeviceStage(Stage):
         tries: int = 3,
         backoff_s: tuple[float, float] = (0.05, 2.0),
         horizon_ticks: int | None = None,
+        host_realtime: bool = True,
     ) -> None:
+        """horizon_ticks None: the link's own default, longer for a host that did not get
+        real-time priority (host_realtime False)."""
         super().__init__(batch=pr.MAX_READINGS)
-        if horizon_ticks is None:  # the link's own default
-            horizon_ticks = transport.default_horizon_ticks
+        if horizon_ticks is None:
+            horizon_ticks = (
+                transport.default_horizon_ticks
+                if host_realtime
+                else transport.unprioritised_horizon_ticks
+            )
         if not 1 <= horizon_ticks <= pr.MAX_PLAN:
             raise ValueError(f"horizon_ticks must be 1..{pr.MAX_PLAN}, got {horizon_ticks}")
         self.transport = transport

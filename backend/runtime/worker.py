@@ -99,7 +99,9 @@ class StallReplay:
     replay: dict[str, Any]
 
 
-def build_stage(spec: StageSpec) -> Stage:
+def build_stage(spec: StageSpec, host_realtime: bool = True) -> Stage:
+    """The stage a spec names; host_realtime: whether this process got real-time priority (a
+    board's default command horizon is longer where it did not)."""
     if spec.simulated:
         from backend.hardware.sim_stage import SimulatedStage, plant_from_values
 
@@ -112,7 +114,9 @@ def build_stage(spec: StageSpec) -> Stage:
         )
     from backend.hardware.device import DeviceStage, transport_for
 
-    return DeviceStage(transport_for(spec.url), horizon_ticks=spec.horizon_ticks)
+    return DeviceStage(
+        transport_for(spec.url), horizon_ticks=spec.horizon_ticks, host_realtime=host_realtime
+    )
 
 
 def _die_with_parent() -> None:
@@ -190,7 +194,7 @@ def main(spec: LoopSpec, commands: Connection, events: Connection) -> None:
     # its own clock would run on unattended meanwhile if its link were open already.
     sched = rtsched.make_realtime(spec.rt_priority)
     try:
-        stage = build_stage(spec.stage)
+        stage = build_stage(spec.stage, host_realtime=sched.granted)
     except Exception as exc:  # a stage that cannot be built or reached: say why and end
         outbox.put(Failed(str(exc) or repr(exc)))
         outbox.close()

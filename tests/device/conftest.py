@@ -43,9 +43,13 @@ class Console:
     """One axis of the console on a board (its loop process, as the server runs it), without
     the HTTP layer."""
 
-    def __init__(self, url: str, **config: float) -> None:
+    def __init__(self, url: str, rt_priority: int | None = 50, **config: float) -> None:
         self.axis = Axis(
-            "x", StageSpec(url=url), ServoConfig(-5e-6, 485e-6, **config), (-10e-6, 490e-6)
+            "x",
+            StageSpec(url=url),
+            ServoConfig(-5e-6, 485e-6, **config),
+            (-10e-6, 490e-6),
+            rt_priority=rt_priority,
         )
         self.axis.start()
 
@@ -93,8 +97,8 @@ class Console:
 def console() -> Iterator[Callable[..., Console]]:
     made: list[Console] = []
 
-    def make(url: str, **config: float) -> Console:
-        c = Console(url, **config)
+    def make(url: str, rt_priority: int | None = 50, **config: float) -> Console:
+        c = Console(url, rt_priority, **config)
         made.append(c)
         return c
 

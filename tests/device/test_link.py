@@ -13,9 +13,15 @@ import numpy as np
 import pytest
 
 from backend.hardware import protocol as pr
-from backend.hardware.device import TCP_HORIZON_TICKS, DeviceError, DeviceStage, transport_for
+from backend.hardware.device import (
+    TCP_HORIZON_TICKS,
+    TCP_HORIZON_TICKS_UNPRIORITISED,
+    DeviceError,
+    DeviceStage,
+    transport_for,
+)
 from backend.hardware.stage import DrivePlan, StageFault
-from tests.device.conftest import Emulator, drive
+from tests.device.conftest import Console, Emulator, drive
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -260,3 +266,20 @@ def test_a_console_that_vanishes_mid_conversation_leaves_the_board_serving(
     with sock:
         state, _ = _ask(sock, dec, pr.MsgType.READ_STATUS, 1)
         assert state.status == 0
+
+
+def test_a_console_without_real_time_priority_plans_further_ahead(
+    start_emulator: Callable[..., Emulator], console: Callable[..., Console]
+) -> None:
+    """A loop that did not get SCHED_FIFO (not asked here, as a user's process or a container
+    is refused it) pauses for longer on a busy host: it sends 100 ms of commands ahead, not
+    50, and still settles its moves."""
+    url = start_emulator("--realtime").tcp_url
+    plain = console(url, rt_priority=None)
+    ready = plain.axis.ready
+    assert ready is not None and ready.realtime["policy"] == "SCHED_OTHER"
+    assert ready.horizon_ticks == TCP_HORIZON_TICKS_UNPRIORITISED == 2 * TCP_HORIZON_TICKS
+    assert "normal priority" in ready.realtime_text
+    record = plain.settle(200e-6)
+    assert record.status == "settled"
+    assert plain.link()["horizon_ticks"] == TCP_HORIZON_TICKS_UNPRIORITISED
