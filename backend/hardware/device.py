@@ -99,13 +99,19 @@ class TcpTransport(Transport):
             self._sock = None
 
     def write(self, data: bytes | bytearray) -> None:
-        if self._sock is None:
+        sock = self._sock
+        if sock is None:
             raise ConnectionError("not connected")
-        self._sock.setblocking(True)
         try:
-            self._sock.sendall(data)
-        finally:
-            self._sock.setblocking(False)
+            sent = sock.send(data)  # a frame fits the socket's buffer: one call, no mode change
+        except BlockingIOError:
+            sent = 0
+        if sent < len(data):  # the buffer is full: the rest, blocking
+            sock.setblocking(True)
+            try:
+                sock.sendall(memoryview(data)[sent:])
+            finally:
+                sock.setblocking(False)
 
     def read(self, timeout_s: float) -> bytes:
         sock = self._sock

@@ -55,6 +55,9 @@ DRIVES_OFF = (
     | StageFault.HORIZON
     | StageFault.SIMULATOR
 )
+_DRIVES_OFF = int(DRIVES_OFF)
+_OUT_OF_RANGE = int(StageFault.SENSOR_OUT_OF_RANGE)
+_STATUS_BITS = {fault: int(bit) for fault, bit in STATUS_OF.items()}
 
 
 def parse_fault(text: str) -> tuple[Fault, float]:
@@ -144,12 +147,17 @@ class Board:
         self.sim.scale_friction(1.0)
 
     def status(self) -> StageFault:
-        bits = self.latched
-        for fault, bit in STATUS_OF.items():
-            if fault in self.injected:
-                bits |= bit
+        return StageFault(self._bits())
+
+    def _bits(self) -> int:
+        """status() as a plain int: it is asked several times a tick, and flag enums are slow."""
+        bits = int(self.latched)
+        if self.injected:
+            for fault, bit in _STATUS_BITS.items():
+                if fault in self.injected:
+                    bits |= bit
         if self._out_of_range:
-            bits |= StageFault.SENSOR_OUT_OF_RANGE
+            bits |= _OUT_OF_RANGE
         return bits
 
     def link_fault(self, fault: Fault) -> bool:
@@ -215,7 +223,7 @@ class Board:
         """The command for the current tick from the plan (or zero past its end), and a pulse
         that is due. Called as a tick begins, and again when a plan comes during it."""
         tick = self.tick
-        off = bool(self.status() & DRIVES_OFF)
+        off = bool(self._bits() & _DRIVES_OFF)
         index = tick - self._plan_start
         depth = pr.DEPTH_NONE
         vcm = 0.0
@@ -281,7 +289,7 @@ class Board:
         self._cur[i] = r.coil_current_a
         self._vcm[i] = self.sim.vcm_voltage_v
         self._pzt[i] = self.sim.pzt_voltage_v
-        self._status[i] = int(self.status())
+        self._status[i] = self._bits()
 
     # --- frames ------------------------------------------------------------------------------
     def _phase_s(self, now: float) -> float:
@@ -314,7 +322,7 @@ class Board:
         head = pr.BoardState(
             self.tick,
             self.tick * TICK_S,
-            int(self.status()),
+            self._bits(),
             flags,
             self.last_pulse_id,
             self.pulses_fired,
@@ -385,9 +393,9 @@ class Board:
         self._begin_tick()
 
     def _install(self, plan: pr.Plan) -> None:
-        if not all(math.isfinite(v) for v in (plan.pulse_amplitude_v, plan.pulse_width_s)):
+        if not (math.isfinite(plan.pulse_amplitude_v) and math.isfinite(plan.pulse_width_s)):
             raise ValueError("pulse values must be finite")
-        if self.status() & DRIVES_OFF:
+        if self._bits() & _DRIVES_OFF:
             return  # amplifiers off: commands ignored
         self._plan_start = plan.start
         self._plan_count = plan.length

@@ -255,7 +255,8 @@ class ExchangeEncoder:
         count = min(max(count, 1), MAX_PLAN)
         scaled = self._scaled[:count]
         np.multiply(vcm_v[:count], VCM_COUNTS_PER_V, out=scaled)
-        np.clip(scaled, -32767.0, 32767.0, out=scaled)
+        np.maximum(scaled, -32767.0, out=scaled)  # np.clip costs several times as much
+        np.minimum(scaled, 32767.0, out=scaled)
         np.rint(scaled, out=scaled)
         self._counts[:count] = scaled
         length = EXCHANGE_HEAD.size + 2 * count

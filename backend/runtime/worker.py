@@ -20,6 +20,7 @@ import ctypes
 import math
 import os
 import pickle
+import select
 import signal
 import struct
 import time
@@ -240,6 +241,10 @@ class _Clock:
         self.pid = os.getpid()
         self.timed: list[cmd.Move] = []  # coordinated moves waiting for their tick
         self.timed_due = math.inf  # the earliest start among them (inf: none)
+        # Commands waiting: one poll(2) on the pipe a tick (Connection.poll builds a selector
+        # each call, about a tenth of the tick's work at rest).
+        self._waiting = select.poll()
+        self._waiting.register(commands.fileno(), select.POLLIN)
 
     def run(self, sched: rtsched.Realtime) -> None:
         stage, servo, shared = self.stage, self.servo, self.shared
@@ -329,7 +334,7 @@ class _Clock:
             servo.command(cmd.Stop())
             self._drop_timed("stop")
         try:
-            while self.commands.poll():
+            while self._waiting.poll(0):
                 c = self.commands.recv()
                 if isinstance(c, cmd.Shutdown):
                     return False

@@ -209,7 +209,8 @@ def fault_evidence(console: ConsoleClient) -> str:
     beyond = (position - target) * np.sign(target - position[0]) > 5.0  # overshot by 5 um
     first = int(faulted.argmax()) if faulted.any() else int(beyond.argmax())
     lines.append(
-        f"run {run['run_id']}: {len(position)} samples, first in fault (or 5 um past its target) at {first}"
+        f"run {run['run_id']}: {len(position)} samples; the first in fault "
+        f"(or 5 um past its target): {first}"
     )
     lines.append("  ".join(names))
     for i in range(max(0, first - 60), min(len(position), first + 40)):
