@@ -5,6 +5,7 @@ what the API does."""
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -154,7 +155,12 @@ def test_limits_that_exclude_where_the_stage_rests_are_refused(operator: httpx.C
     move_and_settle(operator, target_um=100.0)
     response = operator.patch("/config", json={"soft_min_um": 200.0, "soft_max_um": 300.0})
     assert response.status_code == 409, response.text
-    assert "100" in response.json()["detail"] and "outside" in response.json()["detail"]
+    detail = response.json()["detail"]
+    # The position as the sensor reads it: within 10 nm of 100 um (99.99 at times).
+    said = re.fullmatch(
+        r"the stage is at (\S+) um, outside the new soft limits 200.0 to 300.0 um.*", detail
+    )
+    assert said is not None and abs(float(said[1]) - 100.0) <= 0.01 + 1e-9, detail
     config = operator.get("/config").json()
     assert (config["soft_min_um"], config["soft_max_um"]) == pytest.approx((-5.0, 485.0))
     # Limits around the resting stage are fine, and then bind at once.
