@@ -6,6 +6,7 @@ and waits, and kills the process only if it hangs.
 from __future__ import annotations
 
 import contextlib
+import json
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -101,7 +102,8 @@ def move(client: httpx.Client, **body: float) -> str:
 
 def move_and_settle(client: httpx.Client, **body: float) -> dict[str, Any]:
     record = wait_for_move(client, move(client, **body))
-    assert record["status"] == "settled", record
+    # The whole record as text (a dict is cut short in the report): its reason and metrics.
+    assert record["status"] == "settled", json.dumps(record)
     return record
 
 
