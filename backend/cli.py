@@ -363,6 +363,35 @@ def _emulator(args: argparse.Namespace) -> int:
         raise _UsageError(f"cannot listen on {args.host}:{args.port}: {exc.strerror}") from None
 
 
+def _ioc(args: argparse.Namespace) -> int:
+    import asyncio
+    import ipaddress
+
+    if not args.prefix or any(c.isspace() for c in args.prefix) or len(args.prefix) > 32:
+        raise _UsageError(f"--prefix must be 1..32 characters without spaces, got {args.prefix!r}")
+    if not args.console.startswith(("http://", "https://")):
+        raise _UsageError(f"--console must be an http(s):// URL, got {args.console!r}")
+    interfaces = args.interfaces or ["127.0.0.1"]
+    for address in interfaces:
+        try:
+            ipaddress.ip_address(address)
+        except ValueError:
+            raise _UsageError(f"--interfaces: {address!r} is not an IP address") from None
+    token = args.token or os.environ.get("PIEZO_CONSOLE_TOKEN")
+    from backend.client import ConsoleError
+    from backend.ioc.server import serve
+
+    try:
+        asyncio.run(serve(args.console, args.prefix, token, interfaces, args.read_only))
+    except ConsoleError as exc:
+        print(f"piezo-console ioc: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"piezo-console ioc: cannot serve Channel Access: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _bench_device(args: argparse.Namespace) -> int:
     from backend.benchmarks.device import format_table, run_bench
 
@@ -643,6 +672,30 @@ def build_parser() -> argparse.ArgumentParser:
     emu.add_argument("--watchdog-ms", type=float, default=250.0, help="heartbeat timeout")
     emu.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     emu.set_defaults(run=_emulator)
+
+    ioc = sub.add_parser(
+        "ioc", help="an EPICS Channel Access server: one motor record per axis of a console"
+    )
+    ioc.add_argument("--prefix", required=True, help="PV prefix, e.g. LAB:PZ: (axis x: LAB:PZ:x)")
+    ioc.add_argument(
+        "--console", required=True, metavar="URL", help="the console, e.g. http://127.0.0.1:8000"
+    )
+    ioc.add_argument("--token", help="the console's API token (default: PIEZO_CONSOLE_TOKEN)")
+    ioc.add_argument(
+        "--interfaces",
+        nargs="+",
+        metavar="ADDR",
+        help="addresses to serve on (default 127.0.0.1 only; 0.0.0.0 for every interface). "
+        "Port and lists as EPICS has them: EPICS_CAS_SERVER_PORT (default 5064), "
+        "EPICS_CAS_BEACON_ADDR_LIST, EPICS_CAS_AUTO_BEACON_ADDR_LIST; clients set "
+        "EPICS_CA_ADDR_LIST and EPICS_CA_AUTO_ADDR_LIST",
+    )
+    ioc.add_argument(
+        "--read-only",
+        action="store_true",
+        help="refuse writes to the motion PVs (VAL, TWF, limits, ...); STOP and ESTOP still work",
+    )
+    ioc.set_defaults(run=_ioc)
 
     lat = sub.add_parser(
         "latency", help="how late this host wakes a 1 kHz loop; can it drive a realtime board"

@@ -244,3 +244,48 @@ class Emulator(Process):
         """End it with sig (SIGKILL if it hangs); returns everything it printed."""
         self.terminate(timeout_s, sig)
         return "".join(self.stdout)
+
+
+IOC_READY = re.compile(r"^piezo-console ioc: serving ")
+
+
+def ca_env(port: int) -> dict[str, str]:
+    """Channel Access on loopback only, on its own server and repeater ports (port, port + 1):
+    the IOC, its clients and the repeater of one test or bench, apart from any other."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("EPICS_CA_", "EPICS_CAS_"))}
+    env.update(
+        EPICS_CA_SERVER_PORT=str(port),
+        EPICS_CAS_SERVER_PORT=str(port),
+        EPICS_CA_REPEATER_PORT=str(port + 1),
+        EPICS_CA_ADDR_LIST="127.0.0.1",
+        EPICS_CA_AUTO_ADDR_LIST="NO",
+        EPICS_CAS_INTF_ADDR_LIST="127.0.0.1",
+        EPICS_CAS_BEACON_ADDR_LIST="127.255.255.255",
+        EPICS_CAS_AUTO_BEACON_ADDR_LIST="NO",
+    )
+    return env
+
+
+class Repeater(Process):
+    """caproto's CA repeater on the env's EPICS_CA_REPEATER_PORT (clients register with it)."""
+
+    def __init__(self, env: dict[str, str]) -> None:
+        code = "from caproto.commandline.repeater import main; main()"
+        super().__init__([sys.executable, "-c", code], env=env)
+        time.sleep(0.3)
+        if self.proc.poll() is not None:
+            raise ProcessExited(f"the CA repeater ended at once: {''.join(self.stderr)}")
+
+
+class Ioc(Process):
+    """`piezo-console ioc --prefix PREFIX --console URL EXTRA...` with the given CA env, ready
+    once it serves."""
+
+    def __init__(self, prefix: str, console_url: str, env: dict[str, str], *extra: str) -> None:
+        super().__init__(cli("ioc", "--prefix", prefix, "--console", console_url, *extra), env=env)
+        try:
+            self.wait_for(IOC_READY, START_TIMEOUT_S)
+        except AssertionError:
+            self.kill()
+            raise
+        self.prefix = prefix
