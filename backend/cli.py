@@ -392,6 +392,20 @@ def _ioc(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_ioc(args: argparse.Namespace) -> int:
+    from backend.benchmarks.ioc import format_table, run_bench
+
+    if not 2 <= args.moves <= 1000:
+        raise _UsageError(f"--moves must be 2..1000, got {args.moves}")
+    if not 5 <= args.seconds <= 3600:
+        raise _UsageError(f"--seconds must be 5..3600, got {args.seconds:g}")
+    if not 0 <= args.clients <= 200:
+        raise _UsageError(f"--clients must be 0..200, got {args.clients}")
+    result = run_bench(args.moves, args.seconds, args.clients)
+    _print_json_or_table(result, args.json, format_table(result))
+    return 0
+
+
 def _bench_device(args: argparse.Namespace) -> int:
     from backend.benchmarks.device import format_table, run_bench
 
@@ -649,6 +663,20 @@ def build_parser() -> argparse.ArgumentParser:
     b_soak.add_argument("--minutes", type=float, default=10.0, help="run length (default 10)")
     b_soak.add_argument("--clients", type=int, default=20, help="WebSocket clients (default 20)")
     b_soak.set_defaults(run=_bench_soak)
+
+    b_ioc = bench_sub.add_parser(
+        "ioc", help="the EPICS IOC beside REST: put to actuation and completion, .RBV rate, load"
+    )
+    b_ioc.add_argument("--json", action="store_true", help="print one JSON object")
+    b_ioc.add_argument("--moves", type=int, default=20, help="moves each way (default 20)")
+    b_ioc.add_argument(
+        "--seconds",
+        type=float,
+        default=66.0,
+        help="each load phase (default 66: the loop's lag covers its last 65 s)",
+    )
+    b_ioc.add_argument("--clients", type=int, default=20, help="CA monitor clients (default 20)")
+    b_ioc.set_defaults(run=_bench_ioc)
 
     emu = sub.add_parser("emulator", help="serve the simulator as a controller board (TCP/pty)")
     emu.add_argument("--port", type=int, default=7700, help="TCP port (default 7700; 0: any)")

@@ -9,6 +9,11 @@
 # host, e.g. PIEZO_CONSOLE_TOKEN=$(openssl rand -hex 16) PIEZO_CONSOLE_HOST=0.0.0.0; every
 # state-changing request then needs "Authorization: Bearer <token>" (the page asks for it).
 # PIEZO_CONSOLE_PORT and PIEZO_EMULATOR_PORT move the two ports (8000 and 7700).
+#
+# The ioc service serves the stage on EPICS Channel Access as the motor record PZ:x (on
+# 127.0.0.1 port 5064, a client of the console's API): e.g. `caget PZ:x.RBV`, or Bluesky with
+# ophyd's EpicsMotor("PZ:x"). PIEZO_IOC_PREFIX, EPICS_CAS_SERVER_PORT and PIEZO_IOC_INTERFACES
+# (e.g. 0.0.0.0 for the lab's network) change it.
 
 x-image: &image
   build:
@@ -58,6 +63,22 @@ services:
       - console-data:/data
     depends_on:
       emulator:
+        condition: service_healthy
+    restart: on-failure
+
+  ioc:
+    <<: *image
+    command:
+      - piezo-console
+      - ioc
+      - --prefix=${PIEZO_IOC_PREFIX:-PZ:}
+      - --console=http://127.0.0.1:${PIEZO_CONSOLE_PORT:-8000}
+      - --interfaces=${PIEZO_IOC_INTERFACES:-127.0.0.1}
+    environment:
+      PIEZO_CONSOLE_TOKEN: ${PIEZO_CONSOLE_TOKEN:-}
+      EPICS_CAS_SERVER_PORT: ${EPICS_CAS_SERVER_PORT:-5064}
+    depends_on:
+      console:
         condition: service_healthy
     restart: on-failure
 

@@ -24,7 +24,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-import time
 from typing import TYPE_CHECKING, Any
 
 from caproto import AlarmSeverity, AlarmStatus, ChannelAlarm, ChannelType, SkipWrite
@@ -38,11 +37,11 @@ if TYPE_CHECKING:
 log = logging.getLogger("piezo-console.ioc")
 
 RBV_RATE_HZ = 200.0  # .RBV updates while moving (and at most this often at rest)
-POLL_MOVE_S = 0.004  # how often a pending move's record is read from the console
+POLL_MOVE_S = 0.002  # how often a pending move's record is read from the console
 # After the last .RBV of a move is posted, the put completes this much later: caproto sends
 # monitor updates from their own task (batched for up to 2 ms, see backend.ioc), the put's
 # answer at once; a client reading .RBV when its put completes must see the final position.
-FLUSH_S = 0.005
+FLUSH_S = 0.003
 MRES_UM = 0.00001
 PREC = 3
 MAX_SPEED_UM_S = 8000.0  # the rough move's cruise speed on the reference stage
@@ -111,7 +110,8 @@ class AxisRecord(PVGroup):
         self.outcome_severity = AlarmSeverity.NO_ALARM
         self.external = False  # moving on another client's command
         self.position_um = math.nan
-        self.last_posted = (-math.inf, math.nan)  # (monotonic time, value) of the last .RBV
+        self.last_sample = (-math.inf, math.nan)  # (stage time, value) of the last sample posted
+        self.posted_um = math.nan  # the reading .RBV shows (dial)
         self.console_mode = "unknown"
         self.lost = True
         self.follower: asyncio.Task[None] | None = None
@@ -254,11 +254,17 @@ class AxisRecord(PVGroup):
             for pv in (rbv, self.f.dial_readback_value, self.motor, self.mode):
                 await pv.alarm.write(status=status, severity=severity)
 
-    async def sample(self, position_um: float | None, mode: str) -> None:
-        """A telemetry sample (1 kHz): the reading, posted at RBV_RATE_HZ at most."""
-        if position_um is None:
+    async def sample(self, position_um: float | None, t_s: float | None) -> None:
+        """A telemetry sample (1 kHz, stage time t_s): the reading, posted when it changed, at
+        most RBV_RATE_HZ in stage time. The WebSocket brings 25 ms of samples a message, so a
+        moving stage's .RBV goes out in bursts of five, each a reading 5 ms apart."""
+        if position_um is None or t_s is None:
             return
         self.position_um = position_um
+        last_t, last_v = self.last_sample
+        if position_um == last_v or 0.0 <= t_s - last_t < 1.0 / RBV_RATE_HZ:
+            return
+        self.last_sample = (t_s, position_um)
         await self.post_position()
 
     async def post_position(
@@ -267,15 +273,14 @@ class AxisRecord(PVGroup):
         alarm: tuple[AlarmStatus, AlarmSeverity] | None = None,
     ) -> None:
         """.RBV (and .DRBV, .RRBV, .DIFF) from the latest reading; with `alarm`, the readback
-        carries that alarm in the same update (a client sees position and alarm together)."""
+        carries that alarm in the same update (a client sees position and alarm together).
+        `force`: post it even if unchanged (the end of a move)."""
         pos = self.position_um
         if not math.isfinite(pos):
             return
-        now = time.monotonic()
-        last_t, last_v = self.last_posted
-        if not force and (now - last_t < 1.0 / RBV_RATE_HZ or pos == last_v):
+        if not force and pos == self.posted_um:
             return
-        self.last_posted = (now, pos)
+        self.posted_um = pos
         f = self.f
         user = round(self.user(pos), 6)
         # verify_value=False: caproto's value check would reset the alarm (it judges the value
@@ -308,22 +313,25 @@ class AxisRecord(PVGroup):
             await f.limit_violation.write(0, verify_value=False)
         self.generation += 1
         generation = self.generation
-        if not self.pending:
-            self.pending = True
+        starting = not self.pending
+        if starting:
+            self.pending = True  # ours from now (the poll does not take it for another's)
             self.outcome, self.outcome_severity = None, AlarmSeverity.NO_ALARM
             self.done.clear()
+        try:  # the move first: the record's fields follow once the console has it
+            accepted = await self.client.move(target_um=dial, wait=False)
+        except ConsoleError as exc:
+            if starting and generation == self.generation:
+                self.pending = False  # nothing moved: DMOV never left 1
+                self.done.set()
+            raise MoveRefused(f"the console refused the move: {exc}") from exc
+        if starting:
+            self.external = False
             await self.set_alarm(AlarmStatus.NO_ALARM, AlarmSeverity.NO_ALARM)
             await f.done_moving_to_value.write(0, verify_value=False)
             await f.motor_is_moving.write(1, verify_value=False)
-            self.external = False
         await f.direction_of_travel.write(int(dial >= self.position_um), verify_value=False)
         await f.dial_desired_value.write(dial, verify_value=False)
-        try:
-            accepted = await self.client.move(target_um=dial, wait=False)
-        except ConsoleError as exc:
-            if generation == self.generation:
-                await self.finish(f"the console refused the move: {exc}", AlarmSeverity.MINOR_ALARM)
-            raise MoveRefused(str(exc)) from exc
         if generation != self.generation:
             return await self.wait_end()  # superseded while it was being sent
         self.move_id = accepted["move_id"]
@@ -355,7 +363,7 @@ class AxisRecord(PVGroup):
             if status == "superseded":
                 continue  # a newer move of ours carries the motion on
             if status == "settled":
-                await self.finish(None, AlarmSeverity.NO_ALARM)
+                await self.finish(None, AlarmSeverity.NO_ALARM, record)
             elif status == "stopped":
                 await self.finish(
                     f"move stopped: {record.get('reason')}", AlarmSeverity.MINOR_ALARM
@@ -365,13 +373,18 @@ class AxisRecord(PVGroup):
                     f"move {status}: {record.get('reason')}", AlarmSeverity.MAJOR_ALARM
                 )
 
-    async def finish(self, outcome: str | None, severity: AlarmSeverity) -> None:
+    async def finish(
+        self, outcome: str | None, severity: AlarmSeverity, record: dict[str, Any] | None = None
+    ) -> None:
         """The motion has ended: the position brought up to date, then DMOV 1, then every
-        pending put completes (failed, with the alarm, if the move did not settle)."""
+        pending put completes (failed, with the alarm, if the move did not settle). A settled
+        move's record gives the reading it settled at; else the console's state is read."""
         if not self.pending:
             return
-        with_link = not self.link.lost
-        if with_link:
+        metrics = (record or {}).get("metrics") or {}
+        if record is not None and metrics.get("final_error_nm") is not None:
+            self.position_um = float(record["target_um"]) - float(metrics["final_error_nm"]) / 1e3
+        elif not self.link.lost:
             try:
                 state = await self.client.state()
                 if state.get("position_um") is not None:

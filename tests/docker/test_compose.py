@@ -105,8 +105,13 @@ def test_the_compose_demo_builds_comes_up_and_moves_the_stage_within_10_nm(
     env = engine.env
     timings = engine.timings_s
     project = f"pvcsmoke{os.getpid()}"
-    console_port, emulator_port = free_port(), free_port()
-    env |= {"PIEZO_CONSOLE_PORT": str(console_port), "PIEZO_EMULATOR_PORT": str(emulator_port)}
+    console_port, emulator_port, ca_port = free_port(), free_port(), free_ca_port()
+    env |= {
+        "PIEZO_CONSOLE_PORT": str(console_port),
+        "PIEZO_EMULATOR_PORT": str(emulator_port),
+        "EPICS_CAS_SERVER_PORT": str(ca_port),
+        "PIEZO_IOC_PREFIX": "SMOKE:",
+    }
     env.pop("PIEZO_CONSOLE_TOKEN", None)
     compose = ["docker-compose", "-p", project, "-f", str(COMPOSE_FILE)]
     started = time.monotonic()
@@ -157,6 +162,11 @@ def test_the_compose_demo_builds_comes_up_and_moves_the_stage_within_10_nm(
         assert state["mode"] == "holding" and abs(state["error_nm"]) <= TOLERANCE_NM, state
         assert abs(state["position_um"] - 123.45) * 1e3 <= TOLERANCE_NM, state
         assert back["settled"] and abs(final["position_um"] - 23.45) * 1e3 <= TOLERANCE_NM
+
+        t0 = time.monotonic()
+        readback = move_over_epics(ca_port, "SMOKE:x", 60.0)
+        timings["ioc_move"] = time.monotonic() - t0
+        assert abs(readback - 60.0) * 1e3 <= TOLERANCE_NM, readback
     finally:
         t0 = time.monotonic()
         run([*compose, "down", "-v", "--remove-orphans", "-t", "20"], env, 300)
@@ -187,6 +197,48 @@ def test_the_compose_demo_builds_comes_up_and_moves_the_stage_within_10_nm(
         ConsoleClient(f"http://127.0.0.1:{console_port}", timeout_s=2) as gone,
     ):
         gone.health()
+
+
+def free_ca_port() -> int:
+    """A port free for TCP and UDP with the next one free for UDP (CA server and repeater)."""
+    while True:
+        port = free_port()
+        if port > 65000:
+            continue
+        try:
+            for p in (port, port + 1):
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
+                    u.bind(("127.0.0.1", p))
+        except OSError:
+            continue
+        return port
+
+
+def move_over_epics(ca_port: int, record: str, target_um: float) -> float:
+    """The ioc service's motor record, from the host: a put to .VAL that completes when the
+    move has settled, then .RBV (caproto's client, a repeater of the test's own)."""
+    from caproto.sync.client import read, write
+
+    from backend.benchmarks.harness import Repeater, ca_env
+
+    env = ca_env(ca_port)
+    saved = dict(os.environ)
+    os.environ.update({k: v for k, v in env.items() if k.startswith("EPICS_")})
+    repeater = Repeater(env)
+    try:
+        deadline = time.monotonic() + 60.0
+        while True:  # the ioc service starts once the console is healthy
+            try:
+                read(f"{record}.RBV", timeout=2)
+                break
+            except Exception:  # not served yet
+                assert time.monotonic() < deadline, "the ioc service does not answer"
+        write(f"{record}.VAL", target_um, notify=True, timeout=30)
+        return float(read(f"{record}.RBV").data[0])
+    finally:
+        repeater.terminate()
+        os.environ.clear()
+        os.environ.update(saved)
 
 
 def fault_evidence(console: ConsoleClient) -> str:
