@@ -377,7 +377,7 @@ def _ioc(args: argparse.Namespace) -> int:
             ipaddress.ip_address(address)
         except ValueError:
             raise _UsageError(f"--interfaces: {address!r} is not an IP address") from None
-    token = args.token or os.environ.get("PIEZO_CONSOLE_TOKEN")
+    token = args.token or os.environ.get("PIEZO_CONSOLE_TOKEN") or None  # "" is no token
     from backend.client import ConsoleError
     from backend.ioc.server import serve
 
@@ -714,7 +714,7 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="+",
         metavar="ADDR",
         help="addresses to serve on (default 127.0.0.1 only; 0.0.0.0 for every interface). "
-        "Port and lists as EPICS has them: EPICS_CAS_SERVER_PORT (default 5064), "
+        "Port and lists as EPICS has them: EPICS_CA_SERVER_PORT (default 5064), "
         "EPICS_CAS_BEACON_ADDR_LIST, EPICS_CAS_AUTO_BEACON_ADDR_LIST; clients set "
         "EPICS_CA_ADDR_LIST and EPICS_CA_AUTO_ADDR_LIST",
     )

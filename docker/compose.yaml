@@ -12,7 +12,7 @@
 #
 # The ioc service serves the stage on EPICS Channel Access as the motor record PZ:x (on
 # 127.0.0.1 port 5064, a client of the console's API): e.g. `caget PZ:x.RBV`, or Bluesky with
-# ophyd's EpicsMotor("PZ:x"). PIEZO_IOC_PREFIX, EPICS_CAS_SERVER_PORT and PIEZO_IOC_INTERFACES
+# ophyd's EpicsMotor("PZ:x"). PIEZO_IOC_PREFIX, EPICS_CA_SERVER_PORT and PIEZO_IOC_INTERFACES
 # (e.g. 0.0.0.0 for the lab's network) change it.
 
 x-image: &image
@@ -76,7 +76,7 @@ services:
       - --interfaces=${PIEZO_IOC_INTERFACES:-127.0.0.1}
     environment:
       PIEZO_CONSOLE_TOKEN: ${PIEZO_CONSOLE_TOKEN:-}
-      EPICS_CAS_SERVER_PORT: ${EPICS_CAS_SERVER_PORT:-5064}
+      EPICS_CA_SERVER_PORT: ${EPICS_CA_SERVER_PORT:-5064}  # caproto serves TCP and UDP here
     depends_on:
       console:
         condition: service_healthy

@@ -212,7 +212,7 @@ async def serve(
     ctx = Context(pvdb, interfaces)
     names = ", ".join(f"{prefix}{a}" for a in link.axes)
     env = os.environ
-    port = env.get("EPICS_CAS_SERVER_PORT") or env.get("EPICS_CA_SERVER_PORT") or 5064
+    port = env.get("EPICS_CA_SERVER_PORT") or 5064  # caproto serves on this one
     print(
         f"piezo-console ioc: serving {names} (+ :MODE :ERROR_NM :FAULT :PULSES, {prefix}ESTOP, "
         f"{prefix}RESET) on {', '.join(interfaces)} port {port}"

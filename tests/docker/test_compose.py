@@ -109,7 +109,7 @@ def test_the_compose_demo_builds_comes_up_and_moves_the_stage_within_10_nm(
     env |= {
         "PIEZO_CONSOLE_PORT": str(console_port),
         "PIEZO_EMULATOR_PORT": str(emulator_port),
-        "EPICS_CAS_SERVER_PORT": str(ca_port),
+        "EPICS_CA_SERVER_PORT": str(ca_port),
         "PIEZO_IOC_PREFIX": "SMOKE:",
     }
     env.pop("PIEZO_CONSOLE_TOKEN", None)
@@ -216,27 +216,27 @@ def free_ca_port() -> int:
 
 def move_over_epics(ca_port: int, record: str, target_um: float) -> float:
     """The ioc service's motor record, from the host: a put to .VAL that completes when the
-    move has settled, then .RBV (caproto's client, a repeater of the test's own)."""
+    move has settled, then .RBV (caproto's synchronous client, which needs no repeater: not
+    asked to start one, it leaves no socket behind)."""
     from caproto.sync.client import read, write
 
-    from backend.benchmarks.harness import Repeater, ca_env
+    from backend.benchmarks.harness import ca_env
 
     env = ca_env(ca_port)
     saved = dict(os.environ)
     os.environ.update({k: v for k, v in env.items() if k.startswith("EPICS_")})
-    repeater = Repeater(env)
     try:
         deadline = time.monotonic() + 60.0
-        while True:  # the ioc service starts once the console is healthy
+        while True:  # the ioc service starts once the console is healthy: its TCP port
             try:
-                read(f"{record}.RBV", timeout=2)
+                socket.create_connection(("127.0.0.1", ca_port), 1.0).close()
                 break
-            except Exception:  # not served yet
-                assert time.monotonic() < deadline, "the ioc service does not answer"
-        write(f"{record}.VAL", target_um, notify=True, timeout=30)
-        return float(read(f"{record}.RBV").data[0])
+            except OSError:
+                assert time.monotonic() < deadline, "the ioc service does not listen"
+                time.sleep(0.5)
+        write(f"{record}.VAL", target_um, notify=True, timeout=30, repeater=False)
+        return float(read(f"{record}.RBV", repeater=False).data[0])
     finally:
-        repeater.terminate()
         os.environ.clear()
         os.environ.update(saved)
 

@@ -174,7 +174,9 @@ def _at_rest(api: httpx.Client, axis: str = "x") -> None:
         if state["mode"] in ("fault", "estop"):
             from caproto.sync.client import write
 
-            write(f"{PREFIX}RESET", 1, notify=True)  # through the IOC, which holds the lease
+            write(
+                f"{PREFIX}RESET", 1, notify=True, repeater=False
+            )  # through the IOC, which holds the lease
         time.sleep(0.05)
     raise AssertionError(f"axis {axis} not at rest: {state}")
 
@@ -260,7 +262,7 @@ def test_stop_mid_move_stops_it_and_the_client_reports_it(
     while api.get("/axes/x/state").json()["mode"] != "rough":
         assert time.monotonic() < deadline, "the move did not start"
         time.sleep(0.005)
-    write(f"{PREFIX}x.STOP", 1, notify=True)
+    write(f"{PREFIX}x.STOP", 1, notify=True, repeater=False)
     with pytest.raises(Exception, match=r"(?i)fail|alarm"):
         status.wait(10)
     assert not status.success
@@ -300,9 +302,9 @@ def test_a_fault_mid_move_fails_the_plan_with_an_alarm(
         api.delete("/sim/faults")
     from caproto.sync.client import read
 
-    rbv = read(f"{PREFIX}x.RBV", data_type="time")
+    rbv = read(f"{PREFIX}x.RBV", data_type="time", repeater=False)
     assert int(rbv.metadata.severity) == 2, rbv.metadata  # MAJOR
-    assert "amplifier" in _text(read(f"{PREFIX}x:FAULT").data)
+    assert "amplifier" in _text(read(f"{PREFIX}x:FAULT", repeater=False).data)
     _at_rest(api)  # reset through {PREFIX}RESET
 
 
@@ -329,35 +331,38 @@ def test_extra_pvs_and_the_record_fields_a_client_reads(ioc: Ioc, api: httpx.Cli
     from caproto.sync.client import read, write
 
     _at_rest(api)
-    mode = _text(read(f"{PREFIX}x:MODE").data)
+    mode = _text(read(f"{PREFIX}x:MODE", repeater=False).data)
     assert mode in ("idle", "holding")
-    assert _text(read(f"{PREFIX}x:FAULT").data) == ""
+    assert _text(read(f"{PREFIX}x:FAULT", repeater=False).data) == ""
     for field, value in (("MRES", 0.00001), ("PREC", 3), ("RDBD", 0.01), ("DHLM", 485.0)):
-        assert read(f"{PREFIX}x.{field}").data[0] == pytest.approx(value), field
-    assert _text(read(f"{PREFIX}x.EGU").data) == "um"
-    msta = int(read(f"{PREFIX}x.MSTA").data[0])
+        assert read(f"{PREFIX}x.{field}", repeater=False).data[0] == pytest.approx(value), field
+    assert _text(read(f"{PREFIX}x.EGU", repeater=False).data) == "um"
+    msta = int(read(f"{PREFIX}x.MSTA", repeater=False).data[0])
     assert msta & (1 << 1) and not msta & (1 << 10)  # done, not moving
     # HLM is the console's soft limit, and the control limit of VAL
-    write(f"{PREFIX}x.HLM", 400.0, notify=True)
+    write(f"{PREFIX}x.HLM", 400.0, notify=True, repeater=False)
     assert api.get("/axes/x/config").json()["soft_max_um"] == 400.0
-    assert read(f"{PREFIX}x.DHLM").data[0] == 400.0
-    assert read(f"{PREFIX}x.VAL", data_type="control").metadata.upper_ctrl_limit == 400.0
+    assert read(f"{PREFIX}x.DHLM", repeater=False).data[0] == 400.0
+    assert (
+        read(f"{PREFIX}x.VAL", data_type="control", repeater=False).metadata.upper_ctrl_limit
+        == 400.0
+    )
     with pytest.raises(Exception, match=r"(?i)fail|limit"):
-        write(f"{PREFIX}x.VAL", 450.0, notify=True, timeout=5)
-    write(f"{PREFIX}x.HLM", 485.0, notify=True)
+        write(f"{PREFIX}x.VAL", 450.0, notify=True, timeout=5, repeater=False)
+    write(f"{PREFIX}x.HLM", 485.0, notify=True, repeater=False)
     assert api.get("/axes/x/config").json()["soft_max_um"] == 485.0
     # tweak: TWF moves by TWV, the put completing when it has settled
-    start = float(read(f"{PREFIX}x.VAL").data[0])
-    write(f"{PREFIX}x.TWV", 0.5, notify=True)
-    write(f"{PREFIX}x.TWF", 1, notify=True, timeout=10)
+    start = float(read(f"{PREFIX}x.VAL", repeater=False).data[0])
+    write(f"{PREFIX}x.TWV", 0.5, notify=True, repeater=False)
+    write(f"{PREFIX}x.TWF", 1, notify=True, timeout=10, repeater=False)
     assert abs(_position(api) - (start + 0.5)) <= TOLERANCE_UM
     # a new VAL mid-move supersedes the old one: the first put completes with the second move
     with contextlib.suppress(Exception):
-        write(f"{PREFIX}x.VAL", 300.0, notify=False)
+        write(f"{PREFIX}x.VAL", 300.0, notify=False, repeater=False)
     time.sleep(0.05)
-    write(f"{PREFIX}x.VAL", 120.0, notify=True, timeout=10)
+    write(f"{PREFIX}x.VAL", 120.0, notify=True, timeout=10, repeater=False)
     assert abs(_position(api) - 120.0) <= TOLERANCE_UM
-    assert abs(float(read(f"{PREFIX}x.RBV").data[0]) - 120.0) <= TOLERANCE_UM
+    assert abs(float(read(f"{PREFIX}x.RBV", repeater=False).data[0]) - 120.0) <= TOLERANCE_UM
 
 
 def test_a_read_only_ioc_refuses_motion_but_stop_still_works(
@@ -374,10 +379,10 @@ def test_a_read_only_ioc_refuses_motion_but_stop_still_works(
         _at_rest(api)
         before, moves = _position(api), _move_count(api)
         with pytest.raises(Exception, match=r"(?i)write|access|fail"):
-            write("RO:x.VAL", before + 5.0, notify=True, timeout=5)
+            write("RO:x.VAL", before + 5.0, notify=True, timeout=5, repeater=False)
         assert _move_count(api) == moves
-        assert abs(float(read("RO:x.RBV").data[0]) - before) <= TOLERANCE_UM
-        write("RO:x.STOP", 1, notify=True, timeout=5)  # allowed
+        assert abs(float(read("RO:x.RBV", repeater=False).data[0]) - before) <= TOLERANCE_UM
+        write("RO:x.STOP", 1, notify=True, timeout=5, repeater=False)  # allowed
     finally:
         os.environ["EPICS_CA_SERVER_PORT"] = saved
         watcher.terminate()
@@ -393,13 +398,13 @@ def test_a_lost_console_makes_the_records_read_invalid(ca: dict[str, str], tmp_p
     saved = os.environ["EPICS_CA_SERVER_PORT"]
     try:
         os.environ["EPICS_CA_SERVER_PORT"] = str(port)
-        assert int(read("LOST:x.RBV", data_type="time").metadata.severity) == 0
+        assert int(read("LOST:x.RBV", data_type="time", repeater=False).metadata.severity) == 0
         server.terminate()
         deadline = time.monotonic() + 5.0
-        while int(read("LOST:x.RBV", data_type="time").metadata.severity) != 3:
+        while int(read("LOST:x.RBV", data_type="time", repeater=False).metadata.severity) != 3:
             assert time.monotonic() < deadline, f"not INVALID: {watcher.log()}"
             time.sleep(0.1)
-        msta = int(read("LOST:x.MSTA").data[0])
+        msta = int(read("LOST:x.MSTA", repeater=False).data[0])
         assert msta & (1 << 12) and msta & (1 << 9)  # comm error, problem
     finally:
         os.environ["EPICS_CA_SERVER_PORT"] = saved
