@@ -566,6 +566,20 @@ async def _off(fields: Any, instance: Any, value: float) -> float:
     return float(value)
 
 
+@AxisRecord.motor.fields.set_use_switch.putter
+async def _set(fields: Any, instance: Any, value: str) -> str:
+    """Set mode: a VAL put redefines the position, so VAL's control limits (which refuse a
+    value outside the soft limits before any putter) are lifted until Use."""
+    axis = _axis(fields)
+    if value == "Set":
+        axis.refuse_if_read_only()
+        await axis.motor.write_metadata(lower_ctrl_limit=0.0, upper_ctrl_limit=0.0)
+    else:
+        fields.set_use_switch._data["value"] = "Use"
+        await axis.offset_changed()  # the limits back, in user units
+    return str(value)
+
+
 @AxisRecord.motor.fields.user_direction.putter
 async def _dir(fields: Any, instance: Any, value: str) -> str:
     if value != "Pos":

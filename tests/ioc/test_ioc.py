@@ -430,3 +430,42 @@ def test_the_bluesky_example_scans_and_plots(ioc: Ioc, ca: dict[str, str], tmp_p
     assert done.returncode == 0, done.stderr
     assert "in 5 points" in done.stdout
     assert png.stat().st_size > 5000
+
+
+def test_set_redefines_the_user_position_through_off_and_estop_stops_every_axis(
+    ioc: Ioc, api: httpx.Client
+) -> None:
+    from caproto.sync.client import read, write
+
+    _at_rest(api)
+    dial = _position(api)
+    # SET Set + FOFF Variable: a VAL put redefines the user position (OFF), nothing moves
+    write(f"{PREFIX}x.SET", 1, notify=True, repeater=False)
+    write(f"{PREFIX}x.VAL", dial + 1000.0, notify=True, repeater=False)
+    write(f"{PREFIX}x.SET", 0, notify=True, repeater=False)
+    assert read(f"{PREFIX}x.OFF", repeater=False).data[0] == pytest.approx(1000.0, abs=0.011)
+    assert abs(_position(api) - dial) <= TOLERANCE_UM  # the stage did not move
+    deadline = time.monotonic() + 2.0
+    while abs(read(f"{PREFIX}x.RBV", repeater=False).data[0] - (dial + 1000.0)) > 0.011:
+        assert time.monotonic() < deadline, "RBV is not in user units"
+        time.sleep(0.05)
+    assert read(f"{PREFIX}x.HLM", repeater=False).data[0] == pytest.approx(1485.0)
+    # a user target moves the stage to user - OFF
+    write(f"{PREFIX}x.VAL", 1200.0, notify=True, timeout=10, repeater=False)
+    assert abs(_position(api) - 200.0) <= TOLERANCE_UM
+    # FOFF Frozen: SET is refused, OFF unchanged
+    write(f"{PREFIX}x.FOFF", 1, notify=True, repeater=False)
+    write(f"{PREFIX}x.SET", 1, notify=True, repeater=False)
+    with pytest.raises(Exception, match=r"(?i)fail|frozen"):
+        write(f"{PREFIX}x.VAL", 5.0, notify=True, repeater=False)
+    write(f"{PREFIX}x.SET", 0, notify=True, repeater=False)
+    write(f"{PREFIX}x.FOFF", 0, notify=True, repeater=False)
+    write(f"{PREFIX}x.OFF", 0.0, notify=True, repeater=False)
+    assert read(f"{PREFIX}x.HLM", repeater=False).data[0] == pytest.approx(485.0)
+    # ESTOP: every axis e-stopped, drives at zero; RESET clears it
+    write(f"{PREFIX}ESTOP", 1, notify=True, repeater=False)
+    for axis in ("x", "y"):
+        state = api.get(f"/axes/{axis}/state").json()
+        assert state["mode"] == "estop" and state["vcm_voltage_v"] == 0, state
+    _at_rest(api, "x")  # through {PREFIX}RESET
+    _at_rest(api, "y")
