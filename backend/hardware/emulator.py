@@ -604,7 +604,7 @@ def run(
     faults: list[tuple[Fault, float]],
     watchdog_s: float,
     seed: int,
-    rt_priority: int | None = rtsched.DEFAULT_PRIORITY,
+    rt_priority: int | None = rtsched.BOARD_PRIORITY,
 ) -> int:
     """The `piezo-console emulator` process: serve until SIGTERM or SIGINT."""
     import signal

@@ -12,6 +12,9 @@ import os
 from dataclasses import dataclass
 
 DEFAULT_PRIORITY = 50
+# An emulated board stands for separate hardware: above the console's loops, so that a loop's
+# tick never holds up a board's answer (on one machine they share the cores).
+BOARD_PRIORITY = DEFAULT_PRIORITY + 10
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 
 
