@@ -59,7 +59,10 @@ MSTA_MOVING = 1 << 10
 MSTA_COMM_ERR = 1 << 12
 MSTA_MINUS_LS = 1 << 13
 
-_MOVING_MODES = {"rough", "precision", "jogging", "stopping"}
+# Moving on another client's command (the page, a script): DMOV 0 while in these. Not
+# "stopping": a stop ends a motion, and one of ours has ended (its put done) before the table
+# has braked; counting the brake as a motion would toggle DMOV a second time.
+_MOVING_MODES = {"rough", "precision", "jogging"}
 _LATCHED_MODES = {"fault", "estop"}
 
 
@@ -112,6 +115,7 @@ class AxisRecord(PVGroup):
         self.position_um = math.nan
         self.last_sample = (-math.inf, math.nan)  # (stage time, value) of the last sample posted
         self.posted_um = math.nan  # the reading .RBV shows (dial)
+        self.settled_hold = False  # a move has ended: ignore samples still from its motion
         self.console_mode = "unknown"
         self.lost = True
         self.follower: asyncio.Task[None] | None = None
@@ -254,12 +258,19 @@ class AxisRecord(PVGroup):
             for pv in (rbv, self.f.dial_readback_value, self.motor, self.mode):
                 await pv.alarm.write(status=status, severity=severity)
 
-    async def sample(self, position_um: float | None, t_s: float | None) -> None:
+    async def sample(self, position_um: float | None, t_s: float | None, mode: str = "") -> None:
         """A telemetry sample (1 kHz, stage time t_s): the reading, posted when it changed, at
         most RBV_RATE_HZ in stage time. The WebSocket brings 25 ms of samples a message, so a
         moving stage's .RBV goes out in bursts of five, each a reading 5 ms apart."""
         if position_um is None or t_s is None:
             return
+        if self.settled_hold:
+            # The WebSocket's samples lag by tens of ms: after a move has ended, those still on
+            # their way were taken while the table moved, and would put .RBV back on the
+            # approach (0.47 um off, read after the put completed). Until a sample at rest.
+            if mode in _MOVING_MODES or mode == "stopping":
+                return
+            self.settled_hold = False
         self.position_um = position_um
         last_t, last_v = self.last_sample
         if position_um == last_v or 0.0 <= t_s - last_t < 1.0 / RBV_RATE_HZ:
@@ -327,6 +338,7 @@ class AxisRecord(PVGroup):
             raise MoveRefused(f"the console refused the move: {exc}") from exc
         if starting:
             self.external = False
+            self.settled_hold = False  # this move's samples are the news now
             await self.set_alarm(AlarmStatus.NO_ALARM, AlarmSeverity.NO_ALARM)
             await f.done_moving_to_value.write(0, verify_value=False)
             await f.motor_is_moving.write(1, verify_value=False)
@@ -400,6 +412,7 @@ class AxisRecord(PVGroup):
             await self.set_alarm(status, severity)
         await self.post_position(force=True, alarm=(status, severity))
         self.outcome, self.outcome_severity = outcome, severity
+        self.settled_hold = True
         self.pending = False
         f = self.f
         await f.motor_is_moving.write(0, verify_value=False)

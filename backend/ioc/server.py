@@ -163,7 +163,9 @@ async def follow_telemetry(link: ConsoleLink) -> None:
             async for sample in link.client.telemetry(open_timeout_s=5.0):
                 record = link.axes.get(sample.get("axis", ""))
                 if record is not None:
-                    await record.sample(sample.get("position_um"), sample.get("t_s"))
+                    await record.sample(
+                        sample.get("position_um"), sample.get("t_s"), sample.get("mode", "")
+                    )
         except (TimeoutError, OSError, ConsoleError) as exc:
             log.debug("telemetry: %s", exc)
         except Exception as exc:  # websockets' ConnectionClosed and kin: connect again

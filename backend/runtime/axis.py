@@ -167,11 +167,11 @@ class Axis:
             received_wall=time.time(),
         )
         self.moves.add(record)
-        self.loop.send(cmd.Move(record.move_id, target_m, start_mono, self.shared.stop_rung))
+        self.loop.send(cmd.Move(record.move_id, target_m, start_mono))
         return record
 
     def jog(self, velocity_m_s: float) -> None:
-        self.loop.send(cmd.JogVelocity(velocity_m_s, self.shared.stop_rung))
+        self.loop.send(cmd.JogVelocity(velocity_m_s))
 
     def jog_stop(self) -> None:
         self.loop.send(cmd.JogStop())

@@ -52,16 +52,11 @@ class Move:
     # A coordinated move starts at the tick whose deadline (time.monotonic) reaches this, on
     # every axis alike; 0: at once.
     start_mono: float = 0.0
-    # The axis's stop doorbell count when the move was sent (-1: not known). The loop reads
-    # the doorbell before the pipe, so a Stop rung after the move was sent would otherwise be
-    # seen first and the move start after it: a move the stop has overtaken does not start.
-    stops: int = -1
 
 
 @dataclass(frozen=True, slots=True)
 class JogVelocity:
     velocity_m_s: float
-    stops: int = -1  # as Move.stops
 
 
 @dataclass(frozen=True, slots=True)

@@ -338,9 +338,6 @@ class _Clock:
                 c = self.commands.recv()
                 if isinstance(c, cmd.Shutdown):
                     return False
-                if isinstance(c, (cmd.Move, cmd.JogVelocity)) and 0 <= c.stops < self.stop_seen:
-                    self._overtaken(c)  # sent before a Stop that has been carried out
-                    continue
                 if isinstance(c, cmd.Move) and c.start_mono > 0.0:
                     self.timed.append(c)
                     self.timed_due = min(self.timed_due, c.start_mono)
@@ -354,18 +351,6 @@ class _Clock:
         except (EOFError, OSError):
             return False  # the server is gone
         return True
-
-    def _overtaken(self, c: cmd.Move | cmd.JogVelocity) -> None:
-        if isinstance(c, cmd.Move):
-            self.outbox.put(
-                cmd.MoveEnded(
-                    c.move_id,
-                    "stopped",
-                    "stop before the move's start",
-                    self.shared.ring.next_seq,
-                    self.servo.time_s,
-                )
-            )
 
     def _drop_timed(self, why: str) -> None:
         for move in self.timed:

@@ -257,6 +257,7 @@ def test_stop_mid_move_stops_it_and_the_client_reports_it(
     m = ophyd_motors["x"]
     _at_rest(api)
     target = 470.0 if _position(api) < 240.0 else 10.0
+    dmov = _Monitor(f"{PREFIX}x.DMOV")
     status = m.set(target)
     deadline = time.monotonic() + 5.0
     while api.get("/axes/x/state").json()["mode"] != "rough":
@@ -271,6 +272,10 @@ def test_stop_mid_move_stops_it_and_the_client_reports_it(
     assert last["status"] == "stopped", last
     assert abs(_position(api) - target) > 1.0, "it ran on to its target"
     assert m.user_readback.alarm_severity > 0  # the stop shows on .RBV
+    _at_rest(api)
+    values = dmov.close()
+    transitions = [v for i, v in enumerate(values) if i and v != values[i - 1]]
+    assert transitions == [0, 1], values  # one motion, braking included
 
 
 def test_a_fault_mid_move_fails_the_plan_with_an_alarm(
