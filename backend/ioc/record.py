@@ -194,6 +194,8 @@ class AxisRecord(PVGroup):
         if f.retry_deadband.value != rdbd:
             await f.retry_deadband.write(rdbd, verify_value=False)
         m = self.motor
+        if f.set_use_switch.value == "Set":
+            return  # VAL's control limits stay lifted until Use (see the SET putter)
         if m.lower_ctrl_limit != ulo or m.upper_ctrl_limit != uhi:
             await m.write_metadata(lower_ctrl_limit=ulo, upper_ctrl_limit=uhi)
             await f.dial_desired_value.write_metadata(lower_ctrl_limit=lo, upper_ctrl_limit=hi)

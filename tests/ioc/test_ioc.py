@@ -446,6 +446,7 @@ def test_set_redefines_the_user_position_through_off_and_estop_stops_every_axis(
     dial = _position(api)
     # SET Set + FOFF Variable: a VAL put redefines the user position (OFF), nothing moves
     write(f"{PREFIX}x.SET", 1, notify=True, repeater=False)
+    time.sleep(0.3)  # the IOC polls the console's limits meanwhile: they must stay lifted
     write(f"{PREFIX}x.VAL", dial + 1000.0, notify=True, repeater=False)
     write(f"{PREFIX}x.SET", 0, notify=True, repeater=False)
     assert read(f"{PREFIX}x.OFF", repeater=False).data[0] == pytest.approx(1000.0, abs=0.011)
