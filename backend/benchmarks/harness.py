@@ -249,6 +249,27 @@ class Emulator(Process):
 IOC_READY = re.compile(r"^piezo-console ioc: serving ")
 
 
+def free_ca_port() -> int:
+    """A loopback port free for TCP and UDP with the next one free for UDP: a CA server's
+    port and its repeater's (see ca_env)."""
+    import socket
+
+    for _ in range(100):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+        if port > 65000:
+            continue
+        try:
+            for p in (port, port + 1):
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
+                    u.bind(("127.0.0.1", p))
+        except OSError:
+            continue
+        return port
+    raise RuntimeError("no free port pair for Channel Access")
+
+
 def ca_env(port: int) -> dict[str, str]:
     """Channel Access on loopback only, on its own server and repeater ports (port, port + 1):
     the IOC, its clients and the repeater of one test or bench, apart from any other."""

@@ -17,7 +17,6 @@ ports of its own, then:
 from __future__ import annotations
 
 import os
-import socket
 import tempfile
 import threading
 import time
@@ -27,27 +26,10 @@ from typing import Any
 import httpx
 import numpy as np
 
-from backend.benchmarks.harness import LEASE_HEADER, Console, Ioc, Repeater, ca_env
+from backend.benchmarks.harness import LEASE_HEADER, Console, Ioc, Repeater, ca_env, free_ca_port
 
 PREFIX = "BENCH:"
 TARGETS_UM = (100.0, 350.0)
-
-
-def _free_port_pair() -> int:
-    for _ in range(100):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = int(s.getsockname()[1])
-        if port > 65000:
-            continue
-        try:
-            for p in (port, port + 1):
-                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
-                    u.bind(("127.0.0.1", p))
-        except OSError:
-            continue
-        return port
-    raise RuntimeError("no free port pair for Channel Access")
 
 
 class _Counter:
@@ -184,7 +166,7 @@ def _stats(values: list[float]) -> dict[str, float]:
 
 
 def run_bench(moves: int = 20, seconds: float = 66.0, clients: int = 20) -> dict[str, Any]:
-    env = ca_env(_free_port_pair())
+    env = ca_env(free_ca_port())
     saved = dict(os.environ)
     os.environ.update({k: v for k, v in env.items() if k.startswith("EPICS_")})
     from caproto.threading.client import Context

@@ -24,6 +24,7 @@ import httpx
 import numpy as np
 import pytest
 
+from backend.benchmarks.harness import free_ca_port
 from backend.client import ConsoleClient, ConsoleError
 
 REPO = Path(__file__).resolve().parents[2]
@@ -197,21 +198,6 @@ def test_the_compose_demo_builds_comes_up_and_moves_the_stage_within_10_nm(
         ConsoleClient(f"http://127.0.0.1:{console_port}", timeout_s=2) as gone,
     ):
         gone.health()
-
-
-def free_ca_port() -> int:
-    """A port free for TCP and UDP with the next one free for UDP (CA server and repeater)."""
-    while True:
-        port = free_port()
-        if port > 65000:
-            continue
-        try:
-            for p in (port, port + 1):
-                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
-                    u.bind(("127.0.0.1", p))
-        except OSError:
-            continue
-        return port
 
 
 def move_over_epics(ca_port: int, record: str, target_um: float) -> float:

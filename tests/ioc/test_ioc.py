@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,7 +15,7 @@ from typing import Any
 import httpx
 import pytest
 
-from backend.benchmarks.harness import Console, Ioc, Repeater, ca_env
+from backend.benchmarks.harness import Console, Ioc, Repeater, ca_env, free_ca_port
 
 # caproto's client leaves a socket open when it checks for a running repeater (its own code,
 # not ours): with warnings as errors that would fail the test that first connects.
@@ -29,29 +28,11 @@ TOLERANCE_UM = 0.010 * (1 + 1e-6)  # the console's default tolerance (10 nm), on
 PREFIX = "TST:"
 
 
-def _free_ca_port() -> int:
-    """A port free for TCP and UDP, with the next one free for UDP (the repeater)."""
-    for _ in range(100):
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if port > 65000:
-            continue
-        try:
-            for p in (port, port + 1):
-                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
-                    u.bind(("127.0.0.1", p))
-        except OSError:
-            continue
-        return port
-    raise AssertionError("no free port pair for Channel Access")
-
-
 @pytest.fixture(scope="module")
 def ca(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, str]]:
     """This module's CA environment, in this process (the clients) and the children, with a
     repeater that the fixture ends."""
-    env = ca_env(_free_ca_port())
+    env = ca_env(free_ca_port())
     saved = dict(os.environ)
     os.environ.update({k: v for k, v in env.items() if k.startswith("EPICS_")})
     repeater = Repeater(env)
@@ -375,7 +356,7 @@ def test_a_read_only_ioc_refuses_motion_but_stop_still_works(
 ) -> None:
     from caproto.sync.client import read, write
 
-    port = _free_ca_port()
+    port = free_ca_port()
     env = dict(ca, EPICS_CA_SERVER_PORT=str(port), EPICS_CAS_SERVER_PORT=str(port))
     watcher = Ioc("RO:", console.base_url, env, "--read-only")
     saved = os.environ["EPICS_CA_SERVER_PORT"]
@@ -396,7 +377,7 @@ def test_a_read_only_ioc_refuses_motion_but_stop_still_works(
 def test_a_lost_console_makes_the_records_read_invalid(ca: dict[str, str], tmp_path: Path) -> None:
     from caproto.sync.client import read
 
-    port = _free_ca_port()
+    port = free_ca_port()
     env = dict(ca, EPICS_CA_SERVER_PORT=str(port), EPICS_CAS_SERVER_PORT=str(port))
     server = Console(tmp_path / "data", "--no-viser")
     watcher = Ioc("LOST:", server.base_url, env)
