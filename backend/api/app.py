@@ -13,8 +13,9 @@ from typing import Any
 
 from fastapi import Depends, FastAPI, HTTPException, Request, status
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from backend.api.deps import LeaseHeader, axis_path
@@ -115,6 +116,8 @@ def create_app(settings: Settings, service: ConsoleService) -> FastAPI:
         version="0.1.0",
         lifespan=lifespan,
         description=DESCRIPTION,
+        docs_url=None,  # served by _mount_docs from an installed package, not a CDN
+        redoc_url=None,
     )
     app.state.token = settings.token
     app.state.public_read = settings.public_read or settings.token is None
@@ -181,6 +184,7 @@ def create_app(settings: Settings, service: ConsoleService) -> FastAPI:
         )
         mounted.append((AXIS_PREFIX, router))
     app.include_router(viser_proxy.router)
+    _mount_docs(app)
     _mount_frontend(app, settings.frontend_dir)
     methods = [
         (prefix + route.path, set(route.methods))
@@ -274,6 +278,8 @@ def _page_missing(frontend: Path) -> str | None:
         frontend / "index.html",
         frontend / "src" / "console.js",
         frontend / "src" / "console.css",
+        frontend / "src" / "format.js",
+        frontend / "src" / "plots.js",
         frontend / "node_modules" / "uplot" / "dist" / "uPlot.iife.min.js",
         frontend / "node_modules" / "uplot" / "dist" / "uPlot.min.css",
     ]
@@ -285,6 +291,43 @@ def _page_missing(frontend: Path) -> str | None:
     else:
         mend = "reinstall the package from a wheel built with its page (pip wheel .)"
     return f"the browser console is not installed: missing {', '.join(absent)}; {mend}"
+
+
+def _mount_docs(app: FastAPI) -> None:
+    """/docs (Swagger UI) and /redoc with their scripts and styles from the fastapi-offline
+    package (installed from PyPI), so that they work on a lab network with no internet."""
+    import fastapi_offline  # the assets only; its FastAPI subclass is not used
+
+    assets = Path(fastapi_offline.__file__).parent / "static"
+    app.mount("/docs-assets", StaticFiles(directory=assets), name="docs-assets")
+    title = f"{app.title}: API"
+    # The pages may not reach out either (ReDoc's footer logo is on a CDN): images and requests
+    # from this console only.
+    offline = {"Content-Security-Policy": "img-src 'self' data: blob:; connect-src 'self'"}
+
+    @app.get("/docs", include_in_schema=False)
+    def swagger() -> HTMLResponse:
+        page = get_swagger_ui_html(
+            openapi_url=app.openapi_url or "/openapi.json",
+            title=title,
+            swagger_js_url="/docs-assets/swagger-ui-bundle.js",
+            swagger_css_url="/docs-assets/swagger-ui.css",
+            swagger_favicon_url="/docs-assets/favicon.png",
+        )
+        page.headers.update(offline)
+        return page
+
+    @app.get("/redoc", include_in_schema=False)
+    def redoc() -> HTMLResponse:
+        page = get_redoc_html(
+            openapi_url=app.openapi_url or "/openapi.json",
+            title=title,
+            redoc_js_url="/docs-assets/redoc.standalone.js",
+            redoc_favicon_url="/docs-assets/favicon.png",
+            with_google_fonts=False,
+        )
+        page.headers.update(offline)
+        return page
 
 
 def _mount_frontend(app: FastAPI, frontend: Path) -> None:

@@ -180,6 +180,7 @@ class RunQuery:
     settle_max_s: float | None = None
     limit: int = 1000
     offset: int = 0
+    newest_first: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -194,6 +195,7 @@ class MoveQuery:
     settle_max_s: float | None = None  # settle_s at or below
     limit: int = 100
     offset: int = 0
+    newest_first: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -204,6 +206,7 @@ class AuditQuery:
     until_wall: float | None = None
     limit: int = 100
     offset: int = 0
+    newest_first: bool = False
 
 
 def default_console_name() -> str:
@@ -464,7 +467,7 @@ class Store:
             (f"EXISTS (SELECT 1 FROM moves m {moves})", move_params if asked else None),
         )
         rows = self._rows(
-            self._page("runs", where, "started_wall, run_id"),
+            self._page("runs", where, _order(q.newest_first, "started_wall", "run_id")),
             (*params, min(q.limit, MAX_PAGE), q.offset),
         )
         for row in rows:
@@ -532,7 +535,7 @@ class Store:
             ("settle_s <= ?", q.settle_max_s),
         )
         rows = self._rows(
-            self._page("moves", where, "received_wall, move_id"),
+            self._page("moves", where, _order(q.newest_first, "received_wall", "move_id")),
             (*params, min(q.limit, MAX_PAGE), q.offset),
         )
         for row in rows:
@@ -597,7 +600,8 @@ class Store:
             ("time < ?", q.until_wall),
         )
         rows = self._rows(
-            f"SELECT * FROM audit {where} ORDER BY time, id LIMIT ? OFFSET ?",
+            f"SELECT * FROM audit {where} ORDER BY {_order(q.newest_first, 'time', 'id')}"
+            " LIMIT ? OFFSET ?",
             (*params, min(q.limit, MAX_PAGE), q.offset),
         )
         out = []
@@ -626,6 +630,11 @@ class Store:
             f"SELECT * FROM {table} WHERE rowid IN (SELECT rowid FROM {table} {where}"
             f" ORDER BY {order} LIMIT ? OFFSET ?) ORDER BY {order}"
         )
+
+
+def _order(newest_first: bool, *columns: str) -> str:
+    """ORDER BY columns, oldest first, or newest first (a page of the latest rows)."""
+    return ", ".join(f"{c} DESC" if newest_first else c for c in columns)
 
 
 def _where(*conditions: str | tuple[str, Any]) -> tuple[str, tuple[Any, ...]]:

@@ -39,6 +39,8 @@ def test_the_audit_log_is_asked_by_command_and_client(server: Server) -> None:
         assert [(e["client"], e["result"], e["axis"]) for e in stops] == [
             ("bystander", "accepted", "all")
         ]
+        last = api.get("/audit", params={"newest_first": True, "limit": 1}).json()
+        assert [(e["client"], e["command"]) for e in last] == [("bystander", "stop")]
         mine = api.get("/audit", params={"client": CLIENT_ID, "command": "move"}).json()
         assert [e["target_um"] for e in mine] == [120.0]
         assert all(e["time"] <= time.time() for e in mine)
@@ -77,6 +79,10 @@ def test_retention_set_at_run_time_drops_the_oldest_telemetry_and_keeps_the_inde
         kept = api.get(f"/runs/{after[-1]['run_id']}/telemetry.csv")
         assert kept.status_code == 200 and kept.text.startswith("seq,t_s,")
         assert [m["target_um"] for m in api.get("/moves").json()] == [100.0, 300.0, 150.0]
+        last_two = api.get("/moves", params={"newest_first": True, "limit": 2}).json()
+        assert [m["target_um"] for m in last_two] == [150.0, 300.0]  # the page's moves table
+        newest = api.get("/runs", params={"newest_first": True, "limit": 1}).json()
+        assert [r["run_id"] for r in newest] == [after[-1]["run_id"]]
         assert api.get("/health").json()["telemetry_mb"] < used
         entries = api.get("/audit", params={"command": "config"}).json()
         assert entries[-1]["changes"] == {"retention_max_mb": keep_mb}
@@ -98,10 +104,13 @@ def test_a_console_keeps_its_index_in_postgresql_and_finds_it_after_a_restart(
     again = start_server(tmp_path / "b", "--store", postgres_db, "--console-name", "lab-a")
     with again.client() as api:
         assert [m["target_um"] for m in api.get("/moves").json()] == [222.0]
+        move_and_settle(api, target_um=233.0)
+        newest = api.get("/moves", params={"newest_first": True, "limit": 1}).json()
+        assert [m["target_um"] for m in newest] == [233.0]  # ORDER BY ... DESC in PostgreSQL too
         assert any(e["command"] == "move" for e in api.get("/audit").json())
     with psycopg.connect(postgres_db) as db:
         rows = db.execute("SELECT console, axis, target_um FROM moves").fetchall()
-    assert rows == [("lab-a", "x", 222.0)]
+    assert sorted(rows) == [("lab-a", "x", 222.0), ("lab-a", "x", 233.0)]
 
 
 def test_a_store_that_cannot_be_reached_stops_the_start_naming_it_without_its_password(

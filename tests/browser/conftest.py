@@ -30,8 +30,10 @@ PAGE_TIMEOUT_MS = 15_000
 class Server(HarnessConsole):
     """One `piezo-console serve` process on 127.0.0.1 (backend.benchmarks.harness)."""
 
-    def __init__(self, data_dir: Path, port: int = 0, viser: bool = False) -> None:
-        super().__init__(data_dir, *([] if viser else ["--no-viser"]), port=port)
+    def __init__(
+        self, data_dir: Path, port: int = 0, viser: bool = False, extra: tuple[str, ...] = ()
+    ) -> None:
+        super().__init__(data_dir, *([] if viser else ["--no-viser"]), *extra, port=port)
 
 
 ServerExitedError = ProcessExited  # the server ended before it listened (e.g. port taken)
@@ -42,8 +44,8 @@ def start_server(tmp_path: Path) -> Iterator[Callable[..., Server]]:
     """Start servers (fresh data dirs under tmp_path); every one is SIGTERMed at teardown."""
     numbers = itertools.count()
 
-    def make(port: int = 0, viser: bool = False) -> Server:
-        return Server(tmp_path / f"data-{next(numbers)}", port, viser)
+    def make(port: int = 0, viser: bool = False, extra: tuple[str, ...] = ()) -> Server:
+        return Server(tmp_path / f"data-{next(numbers)}", port, viser, extra)
 
     with stopping(make) as start:
         yield start
@@ -95,11 +97,12 @@ class Console:
             raise AssertionError(f"{name} shows {text!r}, not a number") from None
 
     def snapshot(self) -> dict[str, str]:
-        """Every readout at one moment (read in one go in the page)."""
+        """Every readout at one moment (read in one go in the page; of the first axis card)."""
         values: dict[str, str] = self.page.evaluate(
             """() => Object.fromEntries(
                  [...document.querySelectorAll('[data-testid]')]
                    .filter((e) => e.tagName === 'SPAN' || e.tagName === 'DIV')
+                   .reverse()
                    .map((e) => [e.dataset.testid,
                                 e.dataset.testid === 'connection-status'
                                   ? (e.dataset.state || '') : e.textContent.trim()]))"""

@@ -104,7 +104,7 @@ def test_tweak_by_the_selected_step(console: Console) -> None:
     console.wait_live()
     start = move_and_hold(console, 100.0)
     console.testid("jog-step").select_option("1")
-    expect(console.testid("jog-step").locator("option:checked")).to_have_text("1 um")
+    expect(console.testid("jog-step").locator("option:checked")).to_have_text("1 µm")
     console.testid("jog-plus").click()
     console.wait_position(start + 1.0, STEP_TOL_UM)
     end = console.wait_rest()
@@ -223,7 +223,7 @@ def test_invalid_targets_are_refused_visibly_and_nothing_moves(console: Console)
 def focus_page(console: Console) -> None:
     """Click a neutral part of the page, as an operator does before using the keys (arrows in a
     focused select change the select, by design)."""
-    console.page.get_by_role("heading", name="Status").click()
+    console.page.get_by_role("heading", name="Live").click()
 
 
 def test_arrow_key_tweaks_by_the_selected_step(console: Console) -> None:
@@ -466,6 +466,8 @@ def test_a_second_page_is_refused_until_it_takes_over_and_then_the_first_is(
         other.screenshot("refused")
 
         other.testid("lease-take").click()
+        expect(other.testid("lease-confirm-text")).to_contain_text(f"'{a_name}'")
+        other.testid("lease-confirm-take").click()
         expect(other.testid("lease-holder")).to_have_text(f"{b_name} (this console)")
         expect(console.testid("lease-holder")).to_have_text(b_name)
         move_and_hold(other, 80.0)

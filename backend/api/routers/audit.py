@@ -25,8 +25,11 @@ def audit(
     until: float | None = Query(None, ge=0.0, le=1e11, description="before, s since the epoch"),
     limit: int = Query(100, ge=1, le=MAX_PAGE, description="at most this many"),
     offset: int = Query(0, ge=0, le=10**9, description="skip this many (paging)"),
+    newest_first: bool = Query(False, description="newest first (the last entries)"),
 ) -> list[dict[str, Any]]:
-    """Entries of the audit log, oldest first, from its index (which takes in new entries a
-    few times a second). Each has the time, the client's name, the command, its result, and
-    the command's details (axis, target, changes, ...)."""
-    return service.audit_entries(AuditQuery(client, command, since, until, limit, offset))
+    """Entries of the audit log, oldest first (or newest first), from its index (which takes
+    in new entries a few times a second). Each has the time, the client's name, the command,
+    its result, and the command's details (axis, target, changes, ...)."""
+    return service.audit_entries(
+        AuditQuery(client, command, since, until, limit, offset, newest_first)
+    )

@@ -32,6 +32,9 @@ TargetMax = Annotated[
 SettleMin = Annotated[float | None, Query(ge=0.0, le=1e6, description="settled in >= s")]
 SettleMax = Annotated[float | None, Query(ge=0.0, le=1e6, description="settled in <= s")]
 Offset = Annotated[int, Query(ge=0, le=10**9, description="skip this many (paging)")]
+NewestFirst = Annotated[
+    bool, Query(description="newest first (e.g. ?newest_first=true&limit=10: the last ten)")
+]
 OUTCOMES = "^(settled|stopped|failed|superseded)$"
 
 
@@ -54,6 +57,7 @@ def runs(
     settle_max_s: SettleMax = None,
     limit: int = Query(1000, ge=1, le=MAX_PAGE, description="at most this many"),
     offset: Offset = 0,
+    newest_first: NewestFirst = False,
 ) -> list[dict[str, Any]]:
     """Recorded motion (of every axis, or of the axis in the path), oldest first by start:
     "recording" while it is, "complete", or "interrupted" (the server stopped before the run
@@ -72,6 +76,7 @@ def runs(
             settle_max_s,
             limit,
             offset,
+            newest_first,
         )
     )
 
@@ -91,6 +96,7 @@ def past_moves(
     settle_max_s: SettleMax = None,
     limit: int = Query(100, ge=1, le=MAX_PAGE, description="at most this many"),
     offset: Offset = 0,
+    newest_first: NewestFirst = False,
 ) -> list[dict[str, Any]]:
     """Finished moves with their metrics (of every axis, or of the axis in the path), oldest
     first by when they were received, kept across restarts, each with the run that recorded it
@@ -108,6 +114,7 @@ def past_moves(
             settle_max_s,
             limit,
             offset,
+            newest_first,
         )
     )
 
