@@ -7,6 +7,7 @@ echo "== ruff check";        .venv/bin/ruff check .
 echo "== ruff format";       .venv/bin/ruff format --check .
 echo "== mypy";              .venv/bin/mypy
 echo "== import contracts";  .venv/bin/lint-imports
+echo "== page units";        node --test frontend/tests/
 echo "== pytest"
 set +e
 .venv/bin/python -m pytest "$@"

@@ -20,6 +20,9 @@ const TRACKING = new Set(["rough", "precision", "holding"]);
 const LATCHED = new Set(["fault", "estop"]);
 
 const $ = (id) => document.getElementById(id);
+// Text written only when it changes: the readouts are redrawn 25 times a second, and an
+// unchanged text costs the browser nothing this way.
+function setText(el, text) { if (el.textContent !== text) el.textContent = text; }
 const clientId = localStorage.getItem("piezo-client-id") ||
   `console-${Math.random().toString(16).slice(2, 8)}`;
 localStorage.setItem("piezo-client-id", clientId);
@@ -49,11 +52,13 @@ function socketUrl(path, params) {
   if (token) q.set("token", token);
   return `${location.protocol === "https:" ? "wss" : "ws"}://${location.host}${API}${path}?${q}`;
 }
+// The server writes "um" (ASCII, for scripts and logs); the page says µm.
+const micro = (text) => text.replace(/(\d|\)) um\b/g, "$1 µm");
 function describe(detail) {
   if (Array.isArray(detail)) {
-    return detail.map((d) => d.msg + (d.loc && d.loc.length > 1 ? ` (${d.loc.slice(1).join(".")})` : "")).join("; ");
+    return micro(detail.map((d) => d.msg + (d.loc && d.loc.length > 1 ? ` (${d.loc.slice(1).join(".")})` : "")).join("; "));
   }
-  return String(detail);
+  return micro(String(detail));
 }
 
 class ApiError extends Error {
@@ -91,7 +96,7 @@ function say(text, prefix = "") {
     return;
   }
   m.dataset.kind = "error";
-  m.textContent = prefix + text;
+  m.textContent = prefix + micro(text);
 }
 async function command(method, path, body, axisName) {
   try { const d = await api(method, path, body); say(""); return d; }
@@ -122,7 +127,8 @@ class Axis {
     card.querySelector(".name").textContent = this.name;
     card.querySelector(".stage").textContent = info.stage;
     this.card = card;
-    this.q = (id) => card.querySelector(`[data-testid="${id}"]`);
+    const named = Object.fromEntries([...card.querySelectorAll("[data-testid]")].map((e) => [e.dataset.testid, e]));
+    this.q = (id) => named[id];
     const step = this.q("jog-step");
     for (const u of STEPS_UM) {
       const o = document.createElement("option");
@@ -228,23 +234,24 @@ class Axis {
     const s = this.latest, st = this.info.state;
     const mode = s ? s.mode : st.mode;
     const badge = this.q("mode-readout");
-    if (badge.textContent !== mode) { badge.textContent = mode; badge.dataset.mode = mode; }
-    this.card.dataset.mode = mode;
-    if (s) {
-      this.q("position-readout").textContent = f.um(s.position_um);
-      const tracking = TRACKING.has(mode) && s.target_um != null;
-      this.q("target-readout").textContent = tracking ? f.um(s.target_um) : f.DASH;
-      this.q("error-readout").textContent = tracking && s.position_um != null ? f.nm((s.target_um - s.position_um) * 1000) : f.DASH;
-      this.q("vcm-readout").textContent = f.volts(s.vcm_voltage_v, 3);
-      this.q("pzt-readout").textContent = f.volts(s.pzt_voltage_v, 1);
+    if (badge.textContent !== mode) {
+      badge.textContent = mode; badge.dataset.mode = mode; this.card.dataset.mode = mode;
     }
-    this.q("pulses-readout").textContent = String(st.pulses);
+    if (s) {
+      setText(this.q("position-readout"), f.um(s.position_um));
+      const tracking = TRACKING.has(mode) && s.target_um != null;
+      setText(this.q("target-readout"), tracking ? f.um(s.target_um) : f.DASH);
+      setText(this.q("error-readout"), tracking && s.position_um != null ? f.nm((s.target_um - s.position_um) * 1000) : f.DASH);
+      setText(this.q("vcm-readout"), f.volts(s.vcm_voltage_v, 3));
+      setText(this.q("pzt-readout"), f.volts(s.pzt_voltage_v, 1));
+    }
+    setText(this.q("pulses-readout"), String(st.pulses));
     const fault = this.q("fault-readout");
-    fault.textContent = st.fault || (mode === "estop" ? "e-stop" : "none");
-    fault.dataset.fault = st.fault || mode === "estop" ? "1" : "0";
-    const light = this.q("in-position");
-    light.dataset.on = st.in_position ? "1" : "0";
-    light.className = st.in_position ? "light on" : "light";
+    setText(fault, st.fault || (mode === "estop" ? "e-stop" : "none"));
+    const faulted = st.fault || mode === "estop" ? "1" : "0";
+    if (fault.dataset.fault !== faulted) fault.dataset.fault = faulted;
+    const light = this.q("in-position"), on = st.in_position ? "1" : "0";
+    if (light.dataset.on !== on) { light.dataset.on = on; light.className = on === "1" ? "light on" : "light"; }
   }
 }
 
@@ -422,10 +429,12 @@ let live = false;
 function showConnection() {
   live = performance.now() - lastMessage < STALE_MS;
   const c = $("connection");
-  const text = live ? "live" : "stale - reconnecting";
-  if (c.textContent !== text) c.textContent = text;
-  c.className = live ? "pill live" : "pill stale";
-  c.dataset.state = live ? "live" : "stale";
+  const state = live ? "live" : "stale";
+  if (c.dataset.state !== state) {
+    c.textContent = live ? "live" : "stale - reconnecting";
+    c.className = `pill ${state}`;
+    c.dataset.state = state;
+  }
   showBanner();
 }
 
@@ -559,7 +568,11 @@ function cell(row, text, cls) {
   row.appendChild(td);
   return td;
 }
-function fillTable(id, rows, emptyKey) {
+const shown = {};  // each table's data as last drawn: redrawn only when it changes
+function fillTable(id, rows, emptyKey, data) {
+  const key = JSON.stringify(data);
+  if (data !== undefined && shown[id] === key) return;
+  shown[id] = key;
   const body = $(id).querySelector("tbody");
   body.replaceChildren(...rows);
   const empty = document.querySelector(`[data-empty="${emptyKey}"]`);
@@ -584,7 +597,7 @@ async function refreshMoves() {
     cell(tr, x.pulses == null ? f.DASH : String(x.pulses), "num");
     cell(tr, m.client || f.DASH);
     return tr;
-  }), "moves");
+  }), "moves", moves);
 }
 
 // Runs: the last ones recorded; one opened as plots of its telemetry, and downloadable.
@@ -610,7 +623,7 @@ async function refreshRuns() {
       td.appendChild(open);
     }
     return tr;
-  }), "runs");
+  }), "runs", runs);
 }
 
 async function openRun(run) {
@@ -685,7 +698,7 @@ async function refreshDiagnostics() {
       cell(tr, e.command + (e.axis ? ` (${e.axis})` : ""));
       cell(tr, e.result);
       return tr;
-    }), "audit");
+    }), "audit", audit);
   } catch (_) { /* the connection indicator says it */ }
 }
 
@@ -749,7 +762,7 @@ form.addEventListener("submit", async (ev) => {
   } catch (e) {
     // The server's refusal beside the field it names (a 422's loc, or the field in its words).
     const named = Array.isArray(e.detail)
-      ? e.detail.map((d) => [d.loc && d.loc[d.loc.length - 1], d.msg])
+      ? e.detail.map((d) => [d.loc && d.loc[d.loc.length - 1], micro(d.msg)])
       : [[Object.keys(out).find((n) => e.message.includes(n)) || Object.keys(out)[0], e.message]];
     for (const [name, text] of named) if (name && field(name)) fieldError(name, text);
     $("settings-status").textContent = "refused by the console: nothing changed";
@@ -776,9 +789,11 @@ function fitScene() {
   if (!w) return;
   const height = Math.round(Math.min(440, Math.max(220, w * 0.75)));
   const inner = Math.max(SCENE_WIDTH, w), scale = w / inner;
+  // CSS zoom, not a transform: the frame's page is laid out at the inner width and drawn at the
+  // panel's size (its canvas has the panel's pixels, not more, to render and scale).
   frame.style.width = `${inner}px`;
   frame.style.height = `${Math.round(height / scale)}px`;
-  frame.style.transform = scale < 1 ? `scale(${scale})` : "";
+  frame.style.zoom = String(scale);
   box.style.height = `${height}px`;
 }
 new ResizeObserver(fitScene).observe($("scene-frame"));

@@ -213,6 +213,7 @@ def test_invalid_targets_are_refused_visibly_and_nothing_moves(console: Console)
     expect(message).to_contain_text("600")
     expect(message).to_contain_text("soft limits")
     expect(message).to_contain_text("485")  # the limit it is beyond
+    expect(message).to_contain_text("µm")  # the page says µm where the server writes um
     expect(message).to_be_visible()
     assert_still(console, start)
     expect(console.testid("target-readout")).to_have_text("100.000")
@@ -293,11 +294,15 @@ def test_server_restart_under_the_page_goes_stale_then_live(
     assert server.terminate() in (0, -15), server.log()
     console.wait_connection("stale", timeout_s=10.0)
     expect(console.testid("connection-status")).to_contain_text("stale")
+    banner = console.testid("fault-banner")  # a stale page says so where it cannot be missed
+    expect(banner).to_have_attribute("data-kind", "stale")
+    expect(console.testid("banner-cause")).to_contain_text("stale")
     console.screenshot("stale")
 
     again = restart_on(start_server, server.port)
     assert again.port == server.port
     console.wait_connection("live", timeout_s=20.0)
+    expect(banner).to_be_hidden()
     # The readouts come from the new server (a fresh stage: idle at 0 um), without a reload.
     console.wait_mode("idle")
     console.wait_position(0.0, 0.05)

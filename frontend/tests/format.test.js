@@ -1,0 +1,45 @@
+// The page's number formatting (frontend/src/format.js), with Node's own test runner:
+// node --test frontend/tests/
+import assert from "node:assert/strict";
+import test from "node:test";
+
+import * as f from "../src/format.js";
+
+test("a value that rounds to zero is never -0", () => {
+  assert.equal(f.um(-0.0004), "0.000");
+  assert.equal(f.nm(-0.4), "0");
+  assert.equal(f.volts(-0.00001, 3), "0.000");
+  assert.equal(f.um(-0.0006), "-0.001");
+});
+
+test("unknown numbers are a dash, never a stale or NaN text", () => {
+  for (const v of [null, undefined, NaN, Infinity]) assert.equal(f.um(v), "-");
+});
+
+test("positions to the nm, errors in whole nm", () => {
+  assert.equal(f.um(123.4564), "123.456");
+  assert.equal(f.um(0.1 + 0.2), "0.300");
+  assert.equal(f.nm(9.6), "10");
+});
+
+test("lengths in the unit that reads best, µm not um", () => {
+  assert.deepEqual([0.01, 0.1, 1, 10, 100, 1000].map(f.length),
+    ["10 nm", "100 nm", "1 µm", "10 µm", "100 µm", "1 mm"]);
+});
+
+test("tick labels carry as many decimals as their spacing needs, no float noise", () => {
+  assert.deepEqual(f.ticks([0, 0.25, 0.5]), ["0.00", "0.25", "0.50"]);
+  assert.deepEqual(f.ticks([0.1, 0.2, 0.30000000000000004]), ["0.1", "0.2", "0.3"]);
+  assert.deepEqual(f.ticks([-100, -50, 0, 50]), ["-100", "-50", "0", "50"]);
+  assert.deepEqual(f.ticks([149.99, 150, 150.01]), ["149.99", "150.00", "150.01"]);
+  assert.deepEqual(f.ticks([-0.0000001, 1]), ["0", "1"]);
+});
+
+test("sizes and durations", () => {
+  assert.equal(f.size(18_000), "18 kB");
+  assert.equal(f.size(200), "1 kB");
+  assert.equal(f.size(12_340_000), "12.3 MB");
+  assert.equal(f.duration(5.2), "5 s");
+  assert.equal(f.duration(125), "2 min");
+  assert.equal(f.duration(7500), "2 h 05 min");
+});
