@@ -406,7 +406,17 @@ let backoff = 250;
 async function connect() {
   const retry = () => { setTimeout(connect, backoff); backoff = Math.min(backoff * 2, 3000); };
   if (!axisNames.length) {
-    try { buildAxes(await api("GET", "/axes")); } catch (e) { retry(); return; }
+    try {
+      buildAxes(await api("GET", "/axes"));
+      if ($("message").dataset.kind === "token") say("");
+    } catch (e) {
+      if (e.status === 401) {  // a console with a token: say where it goes
+        say("this console needs its token: enter it under Settings, Access");
+        $("message").dataset.kind = "token";
+        if (tab !== "settings") showTab("settings");
+      }
+      retry(); return;
+    }
   }
   const ws = new WebSocket(socketUrl("/ws/telemetry", { ack: "1" }));
   ws.onopen = () => { backoff = 250; };
@@ -452,7 +462,7 @@ function showBanner() {
     kind = "fault"; title = "FAULT";
     cause = latched.map((a) => `${axisNames.length > 1 ? `${a.name}: ` : ""}${a.info.state.fault || "fault"}`).join("; ") + ". Drives at zero.";
     action = "Clear the cause, then Reset."; reset = true;
-  } else if (!live && axisNames.length) {
+  } else if (!live && axisNames.length && (lastMessage > 0 || performance.now() > 3000)) {
     kind = "stale"; title = "No telemetry";
     cause = "the connection to the console is lost or stalled: the readouts are stale.";
     action = "Reconnecting...";
@@ -474,6 +484,7 @@ async function pollAxes() {
       const a = axes.get(info.name);
       if (a) a.info = info;
     }
+    if (tab === "settings") fillSettings(false);
   } catch (_) { /* the connection indicator says it */ }
 }
 setInterval(pollAxes, 200);
@@ -718,10 +729,15 @@ const fieldError = (name, text) => {
   field(name).setAttribute("aria-invalid", text ? "true" : "false");
 };
 function settingsAxis() { return axes.get($("settings-axis").value || axisNames[0]); }
+// Edited and not yet applied: the fields are the operator's until Apply or Revert; otherwise
+// they follow the console (another client may change the config).
+let edited = false;
+form.addEventListener("input", () => { edited = true; });
 function fillSettings(force) {
   const a = settingsAxis();
   if (!a) return;
-  if (!force && form.contains(document.activeElement)) return;  // never under the operator's typing
+  if (!force && edited) return;
+  edited = false;
   const c = a.info.config;
   for (const name of Object.keys(FIELDS)) field(name).value = String(Number(c[name].toPrecision(10)));
   field("controller").value = c.controller;

@@ -77,7 +77,7 @@ def move_card(console: Console, axis: str, target_um: float) -> None:
     box.get_by_test_id("move-button").click()
     expect(box.get_by_test_id("mode-readout")).to_have_text("holding", timeout=15_000)
     position = float(box.get_by_test_id("position-readout").inner_text())
-    assert abs(position - target_um) <= POSITION_TOL_UM, (axis, position)
+    assert abs(position - target_um) <= POSITION_TOL_UM + 1e-9, (axis, position)  # 10 nm: one step
 
 
 def layout(page: Page) -> dict[str, object]:
@@ -431,6 +431,27 @@ def test_each_card_moves_its_own_axis_and_estop_stops_all(
     c.screenshot("estop")
     c.testid("reset-button").click()
     expect(c.testid("fault-banner")).to_be_hidden()
+
+
+def test_a_console_with_a_token_asks_for_it_and_goes_live_once_entered(
+    browser: Browser, start_server: Callable[..., Server], screenshots: Path
+) -> None:
+    server = start_server(extra=("--token", "s3cret-token"))
+    context = browser.new_context(viewport={"width": 1280, "height": 720})
+    try:
+        c = Console(context.new_page(), server, screenshots, "token")
+        c.page.goto(server.url)
+        expect(c.testid("message")).to_contain_text("needs its token", timeout=10_000)
+        expect(c.testid("settings-panel")).to_be_visible()  # where the token goes
+        expect(c.testid("connection-status")).to_have_attribute("data-state", "stale")
+        c.testid("token-input").fill("s3cret-token")
+        c.testid("token-input").press("Tab")
+        c.wait_live()
+        expect(c.testid("message")).to_have_text("")
+        move_and_hold(c, 33.0)  # commands carry it too
+        assert not c.page_errors, c.page_errors
+    finally:
+        context.close()
 
 
 # --- 8: the API docs, offline -----------------------------------------------------------------
