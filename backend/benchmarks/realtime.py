@@ -90,6 +90,7 @@ def _moves(http: httpx.Client, targets: dict[str, list[float]]) -> dict[str, Any
     it. After a fault: reset that axis. The figures over every axis, and per axis."""
     faults: dict[str, list[str]] = {a: [] for a in targets}
     ids: dict[str, list[str]] = {a: [] for a in targets}
+    sent: dict[str, list[float]] = {a: [] for a in targets}  # s after t0 each move was sent
     refusals: list[str] = []
     t0 = time.monotonic()
     count = len(next(iter(targets.values())))
@@ -103,8 +104,11 @@ def _moves(http: httpx.Client, targets: dict[str, list[float]]) -> dict[str, Any
                     faults[axis].append(str(state["fault"]))
                     http.post(f"/axes/{axis}/reset")
                     time.sleep(0.2)
+                sent[axis].append(time.monotonic() - t0)
                 r = http.post(f"/axes/{axis}/move", json={"target_um": axis_targets[k]})
             except httpx.HTTPError as exc:  # a console too starved to answer: a move not made
+                if len(sent[axis]) == len(ids[axis]):
+                    sent[axis].append(time.monotonic() - t0)
                 ids[axis].append("")
                 refusals.append(f"{axis}: no answer ({type(exc).__name__})")
                 continue
@@ -118,6 +122,9 @@ def _moves(http: httpx.Client, targets: dict[str, list[float]]) -> dict[str, Any
         if state["mode"] in ("fault", "estop"):
             faults[axis].append(str(state["fault"]))
         records = [_record(http, axis, move_id) for move_id in ids[axis]]
+        for k, record in enumerate(records):  # when it was sent, and how long it had
+            record["sent_s"] = sent[axis][k]
+            record["had_s"] = sent[axis][k + 1] - sent[axis][k] if k + 1 < len(records) else None
         per_axis[axis] = _figures(records, faults[axis])
     every = _figures(
         [r for x in per_axis.values() for r in x.pop("records")],
@@ -144,6 +151,7 @@ def _record(http: httpx.Client, axis: str, move_id: str) -> dict[str, Any]:
 def _figures(records: list[dict[str, Any]], faults: list[str]) -> dict[str, Any]:
     settle = []
     settled = 0
+    misses = []  # the moves that did not settle in time, as the console reported them
     for record in records:
         m = record.get("metrics") or {}
         s = m.get("settle_s")
@@ -156,6 +164,22 @@ def _figures(records: list[dict[str, Any]], faults: list[str]) -> dict[str, Any]
         ):
             settled += 1
             settle.append(s)
+        else:
+            misses.append(
+                {
+                    "move_id": record.get("move_id"),
+                    "status": record.get("status"),
+                    "reason": record.get("reason"),
+                    "target_um": record.get("target_um"),
+                    "start_um": record.get("start_um"),
+                    "settle_s": s,
+                    "final_error_nm": error,
+                    "rough_s": m.get("rough_s"),
+                    "pulses": m.get("pulses"),
+                    "sent_s": record.get("sent_s"),  # after the first move was sent
+                    "had_s": record.get("had_s"),  # until the next move was sent
+                }
+            )
     arr = np.array(settle) if settle else np.array([np.nan])
     return {
         "moves": len(records),
@@ -165,6 +189,7 @@ def _figures(records: list[dict[str, Any]], faults: list[str]) -> dict[str, Any]
         "settle_p95_s": float(np.nanpercentile(arr, 95)),
         "faults": len(faults),
         "fault_reasons": faults[:20],
+        "misses": misses[:20],
         "records": records,
     }
 
@@ -383,6 +408,16 @@ def format_table(r: dict[str, Any]) -> str:
         lines.append(f"  moves refused: {rt['refusals']}")
     if rt["fault_reasons"]:
         lines.append(f"  faults: {rt['fault_reasons']}")
+    for axis, x in rt.get("per_axis", {"": rt}).items():
+        for miss in x.get("misses", []):
+            why = f" ({miss['reason']})" if miss["reason"] else ""
+            error, had = miss["final_error_nm"], miss["had_s"]
+            lines.append(
+                f"  not settled in 1.5 s, {axis}: sent at {miss['sent_s']:.2f} s, the next "
+                f"{'-' if had is None else f'{had:.2f}'} s later; {miss['start_um']} -> "
+                f"{miss['target_um']:.3f} um, {miss['status']}{why}, final error "
+                f"{'-' if error is None else f'{error:.1f}'} nm, {miss['pulses']} pulses"
+            )
     if st.get("error"):
         lines.append(f"  stall: NOT SHOWN: {st['error']}; set-up: {st}")
     elif st:
