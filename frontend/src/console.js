@@ -579,21 +579,20 @@ function cell(row, text, cls) {
   row.appendChild(td);
   return td;
 }
-const shown = {};  // each table's data as last drawn: redrawn only when it changes
-function fillTable(id, rows, emptyKey, data) {
+const shown = {};  // each table's data as last drawn: its rows are built only when it changes
+function fillTable(id, data, row, emptyKey) {
   const key = JSON.stringify(data);
-  if (data !== undefined && shown[id] === key) return;
+  if (shown[id] === key) return;
   shown[id] = key;
-  const body = $(id).querySelector("tbody");
-  body.replaceChildren(...rows);
+  $(id).querySelector("tbody").replaceChildren(...data.map(row));
   const empty = document.querySelector(`[data-empty="${emptyKey}"]`);
-  if (empty) empty.hidden = rows.length > 0;
+  if (empty) empty.hidden = data.length > 0;
 }
 
 async function refreshMoves() {
   let moves;
   try { moves = await api("GET", "/moves?newest_first=true&limit=15"); } catch (_) { return; }
-  fillTable("moves-table", moves.map((m) => {
+  fillTable("moves-table", moves, (m) => {
     const tr = document.createElement("tr");
     tr.dataset.outcome = m.status;
     tr.dataset.moveId = m.move_id;
@@ -608,7 +607,7 @@ async function refreshMoves() {
     cell(tr, x.pulses == null ? f.DASH : String(x.pulses), "num");
     cell(tr, m.client || f.DASH);
     return tr;
-  }), "moves", moves);
+  }, "moves");
 }
 
 // Runs: the last ones recorded; one opened as plots of its telemetry, and downloadable.
@@ -616,7 +615,7 @@ const runView = { run: null, plots: null };
 async function refreshRuns() {
   let runs;
   try { runs = await api("GET", "/runs?newest_first=true&limit=20"); } catch (_) { return; }
-  fillTable("runs-table", runs.map((r) => {
+  fillTable("runs-table", runs, (r) => {
     const tr = document.createElement("tr");
     tr.dataset.runId = r.run_id;
     tr.dataset.status = r.status;
@@ -634,7 +633,7 @@ async function refreshRuns() {
       td.appendChild(open);
     }
     return tr;
-  }), "runs", runs);
+  }, "runs");
 }
 
 async function openRun(run) {
@@ -688,7 +687,7 @@ $("run-close").onclick = () => {
 async function refreshDiagnostics() {
   try {
     const rows = await Promise.all(axisNames.map((n) => api("GET", `/axes/${encodeURIComponent(n)}/diagnostics`)));
-    fillTable("diagnostics-table", rows.map((d) => {
+    fillTable("diagnostics-table", rows, (d) => {
       const tr = document.createElement("tr");
       tr.dataset.axis = d.axis;
       cell(tr, d.axis);
@@ -698,18 +697,18 @@ async function refreshDiagnostics() {
       cell(tr, d.loop_alive ? `running (pid ${d.loop_pid}, ${d.loop_restarts} restarts)` : "not running");
       cell(tr, String(d.recorder_lost_samples), "num");
       return tr;
-    }), "diagnostics");
+    }, "diagnostics");
     const c = await api("GET", "/telemetry/clients");
     $("telemetry-clients").textContent = `${c.clients.length} (${c.messages_published} messages published)`;
     const audit = await api("GET", "/audit?newest_first=true&limit=15");
-    fillTable("audit-table", audit.map((e) => {
+    fillTable("audit-table", audit, (e) => {
       const tr = document.createElement("tr");
       cell(tr, f.clock(e.time));
       cell(tr, e.client);
       cell(tr, e.command + (e.axis ? ` (${e.axis})` : ""));
       cell(tr, e.result);
       return tr;
-    }), "audit", audit);
+    }, "audit");
   } catch (_) { /* the connection indicator says it */ }
 }
 

@@ -79,7 +79,9 @@ export function fitToPanel(container, plots, heightOf) {
       if (Math.abs(p.width - w) > 1 || Math.abs(p.height - h) > 1) p.setSize({ width: w, height: h });
     }
   };
-  const observer = new ResizeObserver(fit);
-  observer.observe(container);
+  // One observer per container: plots rebuilt (a theme change, another run opened) replace it.
+  if (container.fitObserver) container.fitObserver.disconnect();
+  container.fitObserver = new ResizeObserver(fit);
+  container.fitObserver.observe(container);
   return fit;
 }
