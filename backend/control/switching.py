@@ -31,6 +31,19 @@ END_GUARD_M = 25e-6
 HALT_DECEL_M_S2 = 10.0  # a quick stop; the VCM can brake at ~40 m/s^2 (10 A x 4 N/A on ~1 kg)
 STAGE_FRACTION = 0.875
 STAGE_REACHED_M = 0.5e-6  # an intermediate step counts as reached this close, at standstill
+# Coulomb friction is learned from the force balance over the last few ticks of sliding, the
+# table's acceleration from the second difference of the readings across them (ends and middle,
+# exact for any motion), the thrust weighted alike (a triangle). Judged on the observer's
+# acceleration, which lags, the slips of a stick-slip read low (the thrust, 1.8 N, while the
+# table braked): the estimate sank, the lower it was the more the table stick-slipped, and every
+# later long move of the console crawled at 80 um/s (1.0 N learned: 10 -> 470 um not done in
+# 5 s). Over 9 ms the 10 nm steps of the sensor make less than 0.01 N of it.
+FRICTION_WINDOW_TICKS = 9  # odd
+FRICTION_SAMPLES_KEPT = 50.0
+# Learned from sliding faster than this many Stribeck velocities: a table that stick-slips on
+# more friction than the model's slips at 1.5-3 mm/s, and learned only above 3 mm/s it never
+# learned it (median settle 0.51 s with 30 % more friction, 0.21 s learned).
+LEARN_SPEED_STRIBECKS = 1.0  # the estimate averages about this many ticks' figures
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,6 +60,7 @@ class SwitchingTuning:
 class SwitchingController:
     __slots__ = (
         "_current_a",
+        "_dt",
         "_final_m",
         "_friction_n",
         "_friction_w",
@@ -57,6 +71,10 @@ class SwitchingController:
         "_rough",
         "_still",
         "_tune",
+        "_win_dir",
+        "_win_i",
+        "_win_n",
+        "_win_x",
         "mode",
         "pulse_amplitude_v",
         "pulse_width_s",
@@ -70,11 +88,16 @@ class SwitchingController:
         self._model = model or NominalModel.reference()
         self._tune = tuning
         m = self._model
+        self._dt = dt_s
         self._observer = RigidObserver.kinematic(dt_s, tuning.observer_bandwidth_rad_s)
         self._rough = RoughMove(m, tuning.rough, dt_s)
         self._ifc = ImpactForceController(m, tuning.ifc, dt_s)
         self._friction_n = m.coulomb_friction_n
         self._friction_w = 0.0
+        self._win_x = [0.0] * FRICTION_WINDOW_TICKS  # a ring of readings (m), currents (A)
+        self._win_i = [0.0] * FRICTION_WINDOW_TICKS
+        self._win_n = 0
+        self._win_dir = 0.0
         self._still = 0
         self._jogging = False
         self._final_m = math.nan  # the operator's target while stepping toward it near an end
@@ -236,8 +259,10 @@ class SwitchingController:
         v = obs.velocity
         self._still = self._still + 1 if abs(v) < tune.standstill_m_per_s else 0
         self.pulse_amplitude_v = 0.0
+        if self.mode != ROUGH:
+            self._win_n = 0
         if self.mode == ROUGH:
-            self._learn_friction(v, current_a)
+            self._learn_friction(position_m, v, current_a)
             if self._jogging:
                 self.target_m = self._rough.reference_m
                 self.vcm_voltage_v = self._rough.update(
@@ -339,17 +364,47 @@ class SwitchingController:
             m.force_constant_n_per_a * current_a - m.damping_ns_per_m * v - friction
         ) / m.total_mass_kg
 
-    def _learn_friction(self, v: float, current_a: float) -> None:
-        """Coulomb friction from the force balance while sliding steadily, past the Stribeck
-        region: F_t = K_v I - c v - M a, with the measured current and the observed motion."""
+    def _learn_friction(self, position_m: float, v: float, current_a: float) -> None:
+        """Coulomb friction from the force balance over the last FRICTION_WINDOW_TICKS of
+        sliding past the Stribeck region: F_t = K_v I - c v - M a, with the measured current
+        and the readings."""
         m = self._model
-        acc = self._observer.disturbance
-        # Only near-steady sliding: the observed acceleration lags, so its term is trusted only
-        # when small, and only while the thrust pushes along the motion.
-        if abs(v) < 3.0 * m.stribeck_velocity_m_per_s or abs(acc) > 0.3 or current_a * v <= 0.0:
+        direction = 1.0 if v > 0.0 else -1.0
+        # Sliding one way, the thrust along the motion, on every sample of the window.
+        if not (
+            abs(v) >= LEARN_SPEED_STRIBECKS * m.stribeck_velocity_m_per_s
+            and current_a * v > 0.0
+            and math.isfinite(position_m)
+            and (self._win_n == 0 or direction == self._win_dir)
+        ):
+            self._win_n = 0
             return
-        thrust = m.force_constant_n_per_a * current_a - m.damping_ns_per_m * v
-        sliding = (thrust - m.total_mass_kg * acc) * (1.0 if v > 0 else -1.0)
+        size = FRICTION_WINDOW_TICKS
+        n = self._win_n
+        x, cur = self._win_x, self._win_i
+        x[n % size] = position_m
+        cur[n % size] = current_a
+        self._win_dir = direction
+        n += 1
+        self._win_n = n if n < 2 * size else n - size  # a ring: the newest at (n - 1) % size
+        if n < size:
+            return
+        h = size // 2
+        first = n % size  # the oldest sample
+        span_s = h * self._dt
+        # x(+h) - 2 x(0) + x(-h) = integral of (h - |s|) a: the acceleration under a triangle.
+        x0, xm, x1 = x[first], x[(first + h) % size], x[(first + 2 * h) % size]
+        acc = (x1 - 2.0 * xm + x0) / (span_s * span_s)
+        weighted = 0.0
+        for k in range(1, 2 * h):
+            weighted += (h - abs(k - h)) * cur[(first + k) % size]
+        current = weighted / (h * h)
+        speed = (x1 - x0) / (2.0 * span_s)
+        thrust = m.force_constant_n_per_a * current - m.damping_ns_per_m * speed
+        # What the model's Stribeck curve adds at this speed is taken out (a few %): the figure
+        # is the Coulomb friction.
+        sliding = (thrust - m.total_mass_kg * acc) * direction
+        sliding *= m.coulomb_friction_n / m.stribeck(abs(speed))
         if 0.2 * m.coulomb_friction_n < sliding < 3.0 * m.coulomb_friction_n:
-            self._friction_w = min(self._friction_w + 1.0, 50.0)
+            self._friction_w = min(self._friction_w + 1.0, FRICTION_SAMPLES_KEPT)
             self._friction_n += (sliding - self._friction_n) / self._friction_w

@@ -58,7 +58,9 @@ def move_metrics(
         target_um=target_m * 1e6,
         rough_s=rough_s,
         settle_s=settle_s,
-        final_error_nm=float(error[-1]) * 1e9,
+        # The reading is on a 10 nm grid: to the picometre, without the float noise of
+        # target - reading (one count read 10.000000000021927 nm).
+        final_error_nm=round(float(error[-1]) * 1e9, 3),
         true_final_error_nm=float(target_m - true_m[-1]) * 1e9,
         overshoot_um=overshoot * 1e6,
         pulses=pulses,

@@ -243,3 +243,33 @@ def test_a_host_silent_as_a_stuck_table_breaks_away_near_the_sensor_end_does_not
     run.until(lambda _s: run.ended(move_id) is not None, 3.0, "the move ended")
     ended = run.ended(move_id)
     assert ended is not None and ended.status == "settled", (ended, run.servo.fault)
+
+
+@pytest.mark.parametrize("scale", [0.7, 1.0, 1.3])
+def test_moves_stopped_midway_teach_the_friction_the_table_has(scale: float) -> None:
+    """The friction the controller learns online is the plant's, whatever phase of a move a stop
+    lands in. Learned sample by sample, the slips of a stick-slip read low; the estimate sank
+    (to 1.8 N here, 1.0 N on a CI run) and every later long move crawled in stick-slip."""
+    from dataclasses import replace
+
+    from sim import StageParams
+
+    ref = StageParams.reference()
+    plant = replace(
+        ref,
+        coulomb_friction_n=scale * ref.coulomb_friction_n,
+        static_friction_n=scale * ref.static_friction_n,
+    )
+    run = Lockstep(start_m=0.0, seed=6, plant=plant)
+    rng = np.random.default_rng(6)
+    for _ in range(9):  # as the API's stop tests: settle at 10 um, start to 470 um, stop
+        assert run.settle(10e-6).status == "settled"
+        run.move(470e-6)
+        run.until(lambda s: s.mode == Mode.ROUGH, 1.0, "in rough motion")
+        run.ticks(int(rng.integers(0, 400)))
+        run.command(cmd.Stop())
+        run.until(lambda s: s.mode == Mode.HOLDING, 3.0, "holding")
+    learned = run.servo.controller.friction_estimate_n
+    assert learned == pytest.approx(plant.coulomb_friction_n, rel=0.05)
+    ended = run.settle(470e-6, seconds=1.5)
+    assert ended.status == "settled"
