@@ -117,6 +117,11 @@ class AxisRecord(PVGroup):
         self.posted_um = math.nan  # the reading .RBV shows (dial)
         self.settled_hold = False  # a move has ended: ignore samples still from its motion
         self.console_mode = "unknown"
+        # The console's target, and the one it held at when last at rest: a re-trim in
+        # precision at the target it holds (the table crept 20 nm after a stop) is holding, not
+        # a motion; DMOV toggled twice for one stopped move.
+        self.console_target: float | None = None
+        self.rest_target: float | None = None
         self.lost = True
         self.follower: asyncio.Task[None] | None = None
 
@@ -216,6 +221,10 @@ class AxisRecord(PVGroup):
         if pulses != self.pulses.value:
             await self.pulses.write(pulses, verify_value=False)
         self.console_mode = mode
+        target = state.get("target_um")
+        self.console_target = None if target is None else float(target)
+        if mode not in _MOVING_MODES and mode != "stopping":
+            self.rest_target = self.console_target
         await self.update_status()
 
     async def update_status(self) -> None:
@@ -248,7 +257,8 @@ class AxisRecord(PVGroup):
             elif not self.link.lost and severity == AlarmSeverity.NO_ALARM:
                 await self.set_alarm(AlarmStatus.NO_ALARM, AlarmSeverity.NO_ALARM)
         # An external move (the page, a script): the record shows it moving, as it would.
-        external = self.console_mode in _MOVING_MODES and not self.pending
+        retrim = self.console_mode == "precision" and self.console_target == self.rest_target
+        external = self.console_mode in _MOVING_MODES and not retrim and not self.pending
         if external != self.external:
             self.external = external
             await f.motor_is_moving.write(int(external), verify_value=False)

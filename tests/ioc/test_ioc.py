@@ -430,13 +430,15 @@ def test_set_redefines_the_user_position_through_off_and_estop_stops_every_axis(
     time.sleep(0.3)  # the IOC polls the console's limits meanwhile: they must stay lifted
     write(f"{PREFIX}x.VAL", dial + 1000.0, notify=True, repeater=False)
     write(f"{PREFIX}x.SET", 0, notify=True, repeater=False)
-    assert read(f"{PREFIX}x.OFF", repeater=False).data[0] == pytest.approx(1000.0, abs=0.011)
+    # OFF = VAL - the reading at the put, which may be a count (10 nm) from `dial`: noise is on
+    offset = read(f"{PREFIX}x.OFF", repeater=False).data[0]
+    assert offset == pytest.approx(1000.0, abs=0.011)
     assert abs(_position(api) - dial) <= TOLERANCE_UM  # the stage did not move
     deadline = time.monotonic() + 2.0
     while abs(read(f"{PREFIX}x.RBV", repeater=False).data[0] - (dial + 1000.0)) > 0.011:
         assert time.monotonic() < deadline, "RBV is not in user units"
         time.sleep(0.05)
-    assert read(f"{PREFIX}x.HLM", repeater=False).data[0] == pytest.approx(1485.0)
+    assert read(f"{PREFIX}x.HLM", repeater=False).data[0] == pytest.approx(485.0 + offset)
     # a user target moves the stage to user - OFF
     write(f"{PREFIX}x.VAL", 1200.0, notify=True, timeout=10, repeater=False)
     assert abs(_position(api) - 200.0) <= TOLERANCE_UM
