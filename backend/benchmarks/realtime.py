@@ -94,6 +94,7 @@ def _moves(http: httpx.Client, targets: dict[str, list[float]]) -> dict[str, Any
     refusals: list[str] = []
     t0 = time.monotonic()
     count = len(next(iter(targets.values())))
+    late: list[float] = []  # s each move went after its slot: the sender's own lateness
     for k in range(count):
         due = t0 + k * MOVE_PERIOD_S
         time.sleep(max(0.0, due - time.monotonic()))
@@ -104,7 +105,13 @@ def _moves(http: httpx.Client, targets: dict[str, list[float]]) -> dict[str, Any
                     faults[axis].append(str(state["fault"]))
                     http.post(f"/axes/{axis}/reset")
                     time.sleep(0.2)
+                # Never less than the period after this axis's last move: a sender that was
+                # late (starved beside the console) must not shorten the time the move before
+                # had to settle, or its miss is the bench's, not the console's.
+                if sent[axis]:
+                    time.sleep(max(0.0, t0 + sent[axis][-1] + MOVE_PERIOD_S - time.monotonic()))
                 sent[axis].append(time.monotonic() - t0)
+                late.append(sent[axis][-1] - k * MOVE_PERIOD_S)
                 r = http.post(f"/axes/{axis}/move", json={"target_um": axis_targets[k]})
             except httpx.HTTPError as exc:  # a console too starved to answer: a move not made
                 if len(sent[axis]) == len(ids[axis]):
@@ -131,6 +138,9 @@ def _moves(http: httpx.Client, targets: dict[str, list[float]]) -> dict[str, Any
         [f for x in faults.values() for f in x],
     )
     every.pop("records")
+    lateness = np.array(late) if late else np.array([np.nan])
+    every["sender_late_p99_s"] = float(np.nanpercentile(lateness, 99))
+    every["sender_late_max_s"] = float(np.nanmax(lateness))
     return {**every, "refusals": refusals[:20], "per_axis": per_axis}
 
 
@@ -392,6 +402,9 @@ def format_table(r: dict[str, Any]) -> str:
         f"over 3 ticks old ({100 * h['share_beyond_3']:.3f}%), deepest {h['deepest']} ticks; "
         f"{d['late_exchanges']} late exchanges, at most {d['max_readings_per_exchange']} "
         f"readings in one; {d['pulses_dropped']} pulses dropped",
+        f"  the bench's own sending: each move at most {rt['sender_late_max_s']:.2f} s after "
+        f"its slot (p99 {rt['sender_late_p99_s']:.2f} s), never sooner than 1.5 s after the "
+        "last on its axis",
         f"  WebSocket samples lost: {rt['ws_samples_lost']}; recorder lost samples: "
         f"{d['recorder_lost_samples']}; loop restarts: {d['loop_restarts']}",
     ]
