@@ -9,6 +9,7 @@ import argparse
 import json
 import os
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NoReturn
@@ -120,6 +121,91 @@ def _identify(args: argparse.Namespace) -> int:
     return 0
 
 
+def _load_profile_model(path: str | None) -> Any:
+    from backend.control.stage_profile import ProfileError, load_profile, model_from_profile
+
+    if path is None:
+        return None
+    try:
+        return model_from_profile(load_profile(path))
+    except ProfileError as exc:
+        raise _UsageError(f"--profile: {exc}") from None
+
+
+def _commission(args: argparse.Namespace) -> int:
+    from backend.control.commissioning import CommissioningError
+    from backend.scenario.commission import commission_plant
+
+    params = _load_plant(args.plant)
+    if args.out is not None:
+        out = Path(args.out)
+    else:
+        data_dir, _whence = _data_dir(args.data_dir)
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        stem = Path(args.plant).stem if args.plant else "sim"
+        out = data_dir / "profiles" / f"{stem}-{stamp}.toml"
+    if out.exists() and not args.force:
+        raise _UsageError(f"--out {out}: exists (give --force to replace it)")
+    if not out.parent.is_dir():
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise _UsageError(f"--out {out}: {exc.strerror}") from None
+
+    def say(step: str, values: dict[str, Any]) -> None:
+        shown = ", ".join(
+            f"{k} {m.value:.4g} +/- {m.uncertainty:.2g} {m.unit}" for k, m in values.items()
+        )
+        print(f"  {step}: {shown}", file=sys.stderr, flush=True)
+
+    name = f"simulator, plant {args.plant}" if args.plant else "simulator, the reference plant"
+    try:
+        profile = commission_plant(params, args.seed, stage_name=name, progress=say)
+    except CommissioningError as exc:
+        print(f"piezo-console: commissioning failed, nothing written: {exc}", file=sys.stderr)
+        return 1
+    profile.save(out)
+    v = profile.validation
+    lines = [
+        f"commissioned {name} in {profile.stage_time_s:.1f} s of stage time; profile: {out}",
+        f"  validation, {v['moves']} random moves: nominal model median "
+        f"{v['nominal_median_s']:.3f} s "
+        f"({v['nominal_settled']} settled), commissioned {v['commissioned_median_s']:.3f} s "
+        f"({v['commissioned_settled']} settled): the controller uses the "
+        f"{profile.model} model",
+    ]
+    lines += [
+        f"  {k:<40} {m.value:12.5g} +/- {m.uncertainty:<10.2g} {m.unit}"
+        for k, m in profile.measured.items()
+    ]
+    result = {
+        "profile": str(out),
+        "stage_time_s": profile.stage_time_s,
+        "model": profile.model,
+        "validation": v,
+        "measured": {
+            k: {"value": m.value, "uncertainty": m.uncertainty, "unit": m.unit}
+            for k, m in profile.measured.items()
+        },
+    }
+    _print_json_or_table(result, args.json, "\n".join(lines))
+    return 0
+
+
+def _bench_commission(args: argparse.Namespace) -> int:
+    from backend.scenario.commission import format_table, run_bench
+
+    if not 5 <= args.count <= 1000:
+        raise _UsageError(f"--count must be 5..1000, got {args.count}")
+
+    def say(what: str) -> None:
+        print(f"  ... {what}", file=sys.stderr, flush=True)
+
+    result = run_bench(args.count, args.seed, progress=say)
+    _print_json_or_table(result, args.json, format_table(result))
+    return 0
+
+
 def _bench_control(args: argparse.Namespace) -> int:
     from backend.scenario.bench import format_table, run_bench
 
@@ -176,7 +262,8 @@ def _scenario(args: argparse.Namespace) -> int:
         out = command.prepare_out(args.out)
     except command.ScenarioError as exc:
         raise _UsageError(str(exc)) from None
-    result = command.execute(plan, args.controller, params, seed=args.seed or 0)
+    model = _load_profile_model(args.profile)
+    result = command.execute(plan, args.controller, params, seed=args.seed or 0, model=model)
     if out is not None:
         command.write_outputs(
             result, out, f"{args.scenario} scenario, {args.controller} controller"
@@ -238,7 +325,13 @@ def _serve(args: argparse.Namespace) -> int:
             stored = {}
             axes = [
                 AxisSpec.build(
-                    "x", args.stage or "sim", args.plant, args.seed, args.horizon_ms, where="--"
+                    "x",
+                    args.stage or "sim",
+                    args.plant,
+                    args.seed,
+                    args.horizon_ms,
+                    where="--",
+                    profile_path=args.profile,
                 )
             ]
     except ConfigError as exc:
@@ -504,6 +597,11 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, default=8000, help="port (default 8000; 0: any)")
     serve.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML)")
     serve.add_argument(
+        "--profile",
+        metavar="FILE",
+        help="a stage profile from `piezo-console commission`: the controller is built on it",
+    )
+    serve.add_argument(
         "--data-dir",
         help="recorded runs and the audit log (default: PIEZO_CONSOLE_DATA, else the user's "
         "data directory, e.g. ~/.local/share/piezo-console)",
@@ -575,6 +673,9 @@ def build_parser() -> argparse.ArgumentParser:
     scen.add_argument("--start-um", type=float, help="moves: start position (default 0 um)")
     scen.add_argument("--window-s", type=float, help="seconds per move (default 1.5; paper 2.5)")
     scen.add_argument("--json", action="store_true", help="print one JSON object")
+    scen.add_argument(
+        "--profile", metavar="FILE", help="a stage profile: the controller is built on it"
+    )
     scen.add_argument("--out", metavar="DIR", help="write telemetry.csv and figure.png here")
     scen.set_defaults(run=_scenario)
 
@@ -588,6 +689,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="random moves per robustness plant (default 50)",
     )
     b_ctl.set_defaults(run=_bench_control)
+
+    b_com = bench_sub.add_parser(
+        "commission", help="commissioning on plants unlike the reference, before and after"
+    )
+    b_com.add_argument("--json", action="store_true", help="print one JSON object")
+    b_com.add_argument("--count", type=int, default=50, help="random moves per plant (50)")
+    b_com.add_argument("--seed", type=int, default=1, help="the moves' seed (default 1)")
+    b_com.set_defaults(run=_bench_commission)
 
     b_srv = bench_sub.add_parser("server", help="the console under many WebSocket clients")
     b_srv.add_argument("--json", action="store_true", help="print one JSON object")
@@ -737,6 +846,27 @@ def build_parser() -> argparse.ArgumentParser:
     ident.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     ident.add_argument("--json", action="store_true", help="print one JSON object")
     ident.set_defaults(run=_identify)
+
+    com = sub.add_parser(
+        "commission",
+        help="measure a stage and write its profile (a simulated stage, in simulated time)",
+        description="Measure the stage (the VCM's identification on its bench, then rest, "
+        "breakaway ramps, coil steps and PZT pulses on the stage, each fitted with its "
+        "uncertainty), validate the measured model against the nominal one on random moves, "
+        "and write the profile (TOML). Use it with `serve --profile FILE`, `profile = ` in "
+        "console.toml, or `scenario ... --profile FILE`.",
+    )
+    com.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML) to simulate")
+    com.add_argument(
+        "--out",
+        metavar="FILE",
+        help="where to write the profile (default: the data directory's profiles/)",
+    )
+    com.add_argument("--data-dir", help="the data directory (as for serve)")
+    com.add_argument("--force", action="store_true", help="replace --out if it exists")
+    com.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    com.add_argument("--json", action="store_true", help="print one JSON object")
+    com.set_defaults(run=_commission)
     return parser
 
 

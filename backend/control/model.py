@@ -30,6 +30,10 @@ class NominalModel:
     sensor_resolution_m: float
     sensor_min_m: float
     sensor_max_m: float
+    # The PZT's step per pulse, step = k (V - V0)^1.5 under the hold thrust, where commissioning
+    # measured it (None: the controller's tuning has its own starting figures).
+    pzt_step_gain_m: float | None = None
+    pzt_threshold_v: float | None = None
 
     @classmethod
     def from_params(cls, p: Plant) -> NominalModel:

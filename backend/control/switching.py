@@ -11,7 +11,7 @@ commands come back as attributes (no allocation per tick). Modes:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from backend.control.estimator import RigidObserver
@@ -86,8 +86,12 @@ class SwitchingController:
         self, tuning: SwitchingTuning, model: NominalModel | None = None, dt_s: float = TICK_S
     ) -> None:
         self._model = model or NominalModel.reference()
-        self._tune = tuning
         m = self._model
+        if m.pzt_step_gain_m is not None and m.pzt_threshold_v is not None:
+            # A commissioned stage: the step model starts from what was measured on it.
+            ifc = replace(tuning.ifc, step_gain_m=m.pzt_step_gain_m, threshold_v=m.pzt_threshold_v)
+            tuning = replace(tuning, ifc=ifc)
+        self._tune = tuning
         self._dt = dt_s
         self._observer = RigidObserver.kinematic(dt_s, tuning.observer_bandwidth_rad_s)
         self._rough = RoughMove(m, tuning.rough, dt_s)

@@ -19,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any, Generic, Protocol, TypeVar
 
+from backend.control.model import NominalModel
 from backend.records import Mode
 from backend.runtime import commands as cmd
 from backend.runtime.loopproc import LoopProcess
@@ -120,6 +121,7 @@ class Axis:
         rt_priority: int | None = 50,
         on_move_finished: Callable[[MoveRecord], None] | None = None,
         on_replay: Callable[[str, dict[str, Any]], None] | None = None,
+        model: NominalModel | None = None,
     ) -> None:
         self.name = name
         self.stage_spec = stage
@@ -136,7 +138,7 @@ class Axis:
         self.link: dict[str, Any] | None = None
         self.lost: str | None = None  # why the loop was replaced, until its replacement runs
         self.loop = LoopProcess(
-            LoopSpec(name, stage, config, self.shared.path, None, rt_priority),
+            LoopSpec(name, stage, config, self.shared.path, None, rt_priority, model),
             self.shared,
             self._event,
             self._lost,

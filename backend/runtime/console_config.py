@@ -26,6 +26,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from backend.control.model import NominalModel
+from backend.control.stage_profile import ProfileError, load_profile, model_from_profile
 from backend.control.tunings import CONTROLLER_NAMES
 from backend.hardware.device import transport_for
 from backend.hardware.sim_stage import PlantError, load_plant
@@ -39,6 +41,7 @@ MAX_AXES = 8
 AXIS_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
     "stage": (str, '"sim", "tcp://HOST:PORT" or "serial:///dev/X"'),
     "plant": (str, "a plant parameter file (TOML)"),
+    "profile": (str, "a stage profile from `piezo-console commission` (TOML)"),
     "seed": (int, "the simulated sensor's noise seed"),
     "horizon_ms": (
         int,
@@ -74,6 +77,7 @@ class AxisSpec:
     stage: StageSpec
     sensor_range_m: tuple[float, float]
     config: ServoConfig
+    model: NominalModel | None = None  # from a profile; None: the nominal model
 
     @classmethod
     def build(
@@ -85,6 +89,7 @@ class AxisSpec:
         horizon_ms: int | None = None,
         settings: dict[str, Any] | None = None,
         where: str = "",
+        profile_path: str | Path | None = None,
     ) -> AxisSpec:
         """One axis from its settings; `where` prefixes the key in errors: `axes.y.` in a
         console.toml, `--` on the command line (then spelt as options are)."""
@@ -109,7 +114,13 @@ class AxisSpec:
             seed=seed,
             horizon_ticks=horizon_ms,
         )
-        return cls(name, stage, (lo, hi), config)
+        model = None
+        if profile_path is not None:
+            try:
+                model = model_from_profile(load_profile(profile_path))
+            except ProfileError as exc:
+                raise ConfigError(f"{key('profile')}: {exc}") from None
+        return cls(name, stage, (lo, hi), config, model)
 
 
 def _servo_config(
@@ -253,6 +264,8 @@ def load_console_config(path: str | Path, horizon_ms: int | None = None) -> list
         plant_path = (path.parent / plant) if plant is not None else None
         if plant_path is not None and not plant_path.is_file():
             raise ConfigError(f"{path}: {where}plant {plant}: no such file ({plant_path})")
+        profile = table.get("profile")
+        profile_path = (path.parent / profile) if profile is not None else None
         try:
             specs.append(
                 AxisSpec.build(
@@ -263,6 +276,7 @@ def load_console_config(path: str | Path, horizon_ms: int | None = None) -> list
                     horizon_ms=table.get("horizon_ms", horizon_ms),
                     settings=table,
                     where=where,
+                    profile_path=profile_path,
                 )
             )
         except ConfigError as exc:

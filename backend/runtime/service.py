@@ -76,6 +76,7 @@ class ConsoleService:
                 rt_priority,
                 self.recorder.move_finished,
                 self._write_replay,
+                spec.model,
             )
         self.first = self.axes[first.name]
         self.lease = ControlLease(self.audit)

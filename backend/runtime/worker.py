@@ -68,6 +68,7 @@ class LoopSpec:
     shared_path: str
     fault: str | None = None  # start latched (a restart after the loop died or hung)
     rt_priority: int | None = rtsched.DEFAULT_PRIORITY
+    model: NominalModel | None = None  # a commissioned stage's; None: the nominal model
 
 
 @dataclass(frozen=True, slots=True)
@@ -205,7 +206,8 @@ def main(spec: LoopSpec, commands: Connection, events: Connection) -> None:
     if found and fault:
         fault = f"{fault}; {found}"
     try:
-        servo = Servo(stage, spec.config, NominalModel.reference(), shared.ring, outbox.put, fault)
+        model = spec.model or NominalModel.reference()
+        servo = Servo(stage, spec.config, model, shared.ring, outbox.put, fault)
         _Clock(stage, servo, shared, commands, outbox, spec, running).run(sched)
     finally:
         stage.zero_drives()

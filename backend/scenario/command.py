@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from backend.control.model import NominalModel
 from backend.control.tunings import CONTROLLER_NAMES
 from backend.hardware.sim_stage import Plant
 from backend.runtime.commands import ServoConfig
@@ -139,7 +140,10 @@ def _progress(done: int, total: int) -> None:
     )
 
 
-def execute(p: Plan, controller: str, params: Plant, seed: int) -> RunResult:
+def execute(
+    p: Plan, controller: str, params: Plant, seed: int, model: NominalModel | None = None
+) -> RunResult:
+    """`model`: a commissioned stage's (None: the nominal model)."""
     warm_up(params)
     return run_moves(
         controller,
@@ -149,6 +153,7 @@ def execute(p: Plan, controller: str, params: Plant, seed: int) -> RunResult:
         seed=seed,
         start_m=p.start_m,
         progress=_progress,
+        model=model,
     )
 
 

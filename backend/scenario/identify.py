@@ -89,6 +89,10 @@ def identify(
         "identified": estimate.parameters,
         "true": true,
         "relative_error": relative_errors(estimate.parameters, plant),
+        # How far each estimate still moved over the record's last quarter (its uncertainty).
+        "spread": {
+            key: float(np.std(h[-max(len(h) // 4, 1) :])) for key, h in estimate.history.items()
+        },
         "run": {
             "duration_s": n * dt_s,
             "sample_period_s": dt_s,

@@ -68,8 +68,10 @@ def run_moves(
     start_m: float = 0.0,
     tol_m: float = 10e-9,
     progress: Callable[[int, int], None] | None = None,
+    model: NominalModel | None = None,
 ) -> RunResult:
-    """Consecutive moves from rest at start_m; each target holds for its window."""
+    """Consecutive moves from rest at start_m; each target holds for its window. `model`: what
+    the controller is built on (a commissioned stage's; default the reference)."""
     params = params or load_plant(None)
     windows = [window_s] * len(targets_m) if isinstance(window_s, (int, float)) else list(window_s)
     ticks_per = [round(w / TICK_S) for w in windows]
@@ -79,7 +81,7 @@ def run_moves(
     events: list[cmd.Event] = []
     # No operator watches a scenario: a move may take its whole window, however long.
     config = replace(servo_config(params, controller_name, tol_m), move_timeout_s=math.inf)
-    servo = Servo(stage, config, NominalModel.reference(), ring, events.append)
+    servo = Servo(stage, config, model or NominalModel.reference(), ring, events.append)
     readings = stage.readings
     stage.collect()
     servo.observe(readings[0])

@@ -91,6 +91,7 @@ def _serve_exit(tmp_path: Path, toml: str, *files: tuple[str, str]) -> tuple[int
         ("[axes]\n", "no axes"),
         ("[axes.x]\n[store]\nkeep_mb = -1\n", "store.keep_mb"),
         ("[axes.x]\n[store]\nkeep = 5\n", "store.keep"),
+        ('[axes.x]\nprofile = "missing.toml"\n', "axes.x.profile"),
     ],
     ids=[
         "unknown key",
@@ -103,6 +104,7 @@ def _serve_exit(tmp_path: Path, toml: str, *files: tuple[str, str]) -> tuple[int
         "empty",
         "negative retention",
         "unknown store key",
+        "missing profile",
     ],
 )
 def test_a_bad_console_toml_exits_2_naming_the_key(tmp_path: Path, toml: str, named: str) -> None:
@@ -110,6 +112,15 @@ def test_a_bad_console_toml_exits_2_naming_the_key(tmp_path: Path, toml: str, na
     assert status == 2, stderr
     assert len(stderr.splitlines()) == 1 and named in stderr, stderr
     assert not (tmp_path / "data" / "audit.jsonl").exists()  # nothing started
+
+
+def test_a_profile_is_read_relative_to_the_console_toml_and_checked(tmp_path: Path) -> None:
+    status, stderr = _serve_exit(
+        tmp_path,
+        '[axes.x]\nprofile = "stage.toml"\n',
+        ("stage.toml", "version = 1\n[measured.total_mass_kg]\nvalue = 0.0\n"),
+    )
+    assert status == 2 and "axes.x.profile" in stderr and "total_mass_kg" in stderr, stderr
 
 
 def test_a_plant_file_is_read_relative_to_the_console_toml(tmp_path: Path) -> None:

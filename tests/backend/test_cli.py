@@ -147,3 +147,28 @@ def test_bench_soak_keeps_the_store_consistent_and_a_killed_server_loses_under_a
     kill = result["sigkill"]
     assert kill["mode_at_kill"] == "jogging", kill
     assert kill["status_after_restart"] == "interrupted" and 0 <= kill["lost_s"] <= 1.0, kill
+
+
+def test_commission_writes_a_profile_and_will_not_overwrite_one(tmp_path: Path) -> None:
+    out = tmp_path / "stage.toml"
+    done = run("commission", "--out", str(out), "--json")
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    assert result["profile"] == str(out) and out.is_file()
+    assert result["stage_time_s"] <= 60.0
+    mass = result["measured"]["total_mass_kg"]
+    assert mass["unit"] == "kg" and mass["value"] == pytest.approx(0.944, rel=0.02)
+    assert result["model"] in ("commissioned", "nominal")
+    again = run("commission", "--out", str(out))
+    assert again.returncode == 2 and "--out" in again.stderr and "exists" in again.stderr
+
+
+def test_bench_commission_prints_both_models_on_every_plant() -> None:
+    done = run("bench", "commission", "--count", "5", "--json", timeout_s=300)
+    assert done.returncode == 0, done.stderr
+    plants = json.loads(done.stdout)["plants"]
+    assert {"reference", "friction x2", "weak motor (3.0 N/A, 5.5 ohm)"} <= set(plants)
+    for name, x in plants.items():
+        assert "error" not in x, (name, x)
+        assert x["commissioned"]["moves"] == 5 and x["reference"]["moves"] == 5
+        assert x["commissioned"]["settled_within_1_s"] == 1.0, (name, x["commissioned"])

@@ -1,0 +1,293 @@
+"""Commissioning on a stage: the axis's servo takes the table to the middle of its soft range,
+then the experiments of `backend.control.commissioning` drive it tick by tick, every tick
+checked against the soft limits, the stage's faults and a stop request; the drives go to zero
+after each experiment and on any stop. The fits make a `StageProfile`.
+
+It runs in lockstep: over a simulated stage in simulated time (`backend.scenario.commission`:
+`piezo-console commission --plant` and `bench commission`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from backend.control import commissioning as cm
+from backend.control.model import NominalModel
+from backend.control.tunings import SWITCHING_TUNINGS
+from backend.hardware.stage import TICK_S, DrivePlan, Stage, StageFault
+from backend.runtime import commands as cmd
+from backend.runtime.servo import Servo
+from backend.runtime.telemetry import TelemetryRing
+
+MARGIN_M = 20e-6  # an experiment stops this far inside a soft limit
+GO_TO_TOLERANCE_M = 5e-6
+BACK_M = 10e-6  # a table released springs back its presliding (a few um): not a runaway
+
+
+class CommissioningStopped(cm.CommissioningError):
+    """Stopped (by the operator, a fault, a soft limit) with the drives at zero."""
+
+
+class Commissioning:
+    """The sequence on one stage, in lockstep (the stage advanced one tick per step)."""
+
+    def __init__(
+        self,
+        stage: Stage,
+        config: cmd.ServoConfig,
+        model: NominalModel | None = None,
+        stop: Callable[[], str | None] | None = None,
+        progress: Callable[[str, dict[str, cm.Measured]], None] | None = None,
+        vcm: dict[str, cm.Measured] | None = None,
+    ) -> None:
+        """`vcm`: the VCM's own identification (force and back-EMF constants, shaft mass,
+        damping), made on its bench (the paper's experiment); without it the nominal model's
+        force constant is taken."""
+        self.vcm = vcm or {}
+        self.stage = stage
+        self.config = config
+        self.model = model or NominalModel.reference()
+        self.stop = stop or (lambda: None)
+        self.progress = progress
+        self.ticks = 0
+        self._started_m = math.nan
+        self._plan = DrivePlan(stage.horizon_ticks)
+        self._pulse_id = 0
+        n = stage.collect()
+        self.reading = stage.readings[max(n, 1) - 1]
+
+    @property
+    def stage_time_s(self) -> float:
+        return self.ticks * TICK_S
+
+    def _step(self, vcm_v: float, pulse_v: float) -> None:
+        plan = self._plan
+        plan.count = 1
+        plan.vcm_v[0] = vcm_v
+        plan.pulse_amplitude_v = pulse_v
+        plan.pulse_width_s = cm.PULSE_WIDTH_S
+        if pulse_v > 0.0:
+            self._pulse_id += 1
+            plan.pulse_id = self._pulse_id
+        self.stage.send(plan)
+        self.stage.advance()
+        n = self.stage.collect()
+        if n:
+            self.reading = self.stage.readings[n - 1]
+        self.ticks += 1
+
+    def _check(self, name: str) -> None:
+        r = self.reading
+        why = self.stop()
+        if not why and r.faults:
+            why = f"stage fault: {StageFault(r.faults).describe()}"
+        if not why and not math.isfinite(r.position_m):
+            why = "no reading"
+        cfg = self.config
+        x, x0 = r.position_m, self._started_m
+        # Within MARGIN_M of a soft limit only while coming back from it (an experiment that
+        # starts near one moves away from it), never past it.
+        near_low = x < cfg.soft_min_m + MARGIN_M and x < x0 - BACK_M
+        near_high = x > cfg.soft_max_m - MARGIN_M and x > x0 + BACK_M
+        if not why and (near_low or near_high or not cfg.soft_min_m <= x <= cfg.soft_max_m):
+            why = f"the table reached {x * 1e6:.1f} um, at a soft limit"
+        if why:
+            self.stage.zero_drives()
+            raise CommissioningStopped(f"commissioning stopped in {name}: {why}")
+
+    def run(self, name: str, experiment: cm.Experiment) -> dict[str, Any]:
+        self._started_m = self.reading.position_m
+        try:
+            drive = next(experiment)
+            while True:
+                self._step(*drive)
+                self._check(name)
+                drive = experiment.send(self.reading)
+        except StopIteration as done:
+            result: dict[str, Any] = done.value
+            return result
+        finally:
+            self.stage.zero_drives()
+
+    def centre(self, target_m: float, within_m: float = 60e-6) -> list[dict[str, Any]]:
+        """Breakaway shots toward target_m until the table is within `within_m` of it (at most
+        12): no controller needed, so a stage the nominal model drives badly gets there too. The
+        shots are measurements as well (the caller may fit them)."""
+        m = self.model
+        shots: list[dict[str, Any]] = []
+        for _ in range(12):
+            distance = target_m - self.reading.position_m
+            if abs(distance) <= within_m:
+                return shots
+            direction = 1.0 if distance > 0 else -1.0
+            shots.append(self.run("centring", cm.breakaway(m, direction, self.stage.tick_s)))
+        raise CommissioningStopped(
+            f"commissioning could not bring the table to {target_m * 1e6:.0f} um in 12 breakaway "
+            f"shots (it is at {self.reading.position_m * 1e6:.1f} um)"
+        )
+
+    def go_to(self, target_m: float) -> None:
+        """A move with the axis's own servo (the reference model's controller)."""
+        ring = TelemetryRing(1 << 14)
+        events: list[cmd.Event] = []
+        # Near is enough (the experiments need room, not nanometres): a stage the nominal model
+        # drives badly (twice its friction) still gets there.
+        loose = dataclasses.replace(self.config, tolerance_m=GO_TO_TOLERANCE_M)
+        servo = Servo(self.stage, loose, self.model, ring, events.append)
+        servo.observe(self.reading)
+        servo.command(cmd.Move("commission", target_m))
+        ended: list[cmd.MoveEnded] = []
+        for _ in range(5000):
+            servo.tick(self.reading)
+            self.stage.advance()
+            n = self.stage.collect()
+            if n:
+                self.reading = self.stage.readings[n - 1]
+            self.ticks += 1
+            why = self.stop()
+            if why:
+                self.stage.zero_drives()
+                raise CommissioningStopped(f"commissioning stopped on the way to the middle: {why}")
+            ended = [e for e in events if isinstance(e, cmd.MoveEnded)]
+            if ended:
+                if ended[0].status != "settled":
+                    raise CommissioningStopped(
+                        f"commissioning could not reach the middle of the range: {ended[0].reason}"
+                    )
+                break
+        if not ended:
+            self.stage.zero_drives()
+            raise CommissioningStopped(
+                "commissioning could not bring the table to the middle of the range in 5 s "
+                f"(it is at {self.reading.position_m * 1e6:.1f} um)"
+            )
+        self.stage.zero_drives()
+        for _ in range(250):  # no thrust, and the coil's current decayed (L/R is ~26 ms)
+            self._step(0.0, 0.0)
+
+    def measure(self) -> dict[str, cm.Measured]:
+        m = self.model
+        dt = self.stage.tick_s
+        middle = 0.5 * (self.config.soft_min_m + self.config.soft_max_m)
+        out: dict[str, cm.Measured] = {}
+
+        def report(step: str, values: dict[str, cm.Measured]) -> None:
+            cm.check_fits(values)
+            out.update(values)
+            if self.progress:
+                self.progress(step, values)
+
+        slides = self.centre(middle)
+        rest = self.run("rest", cm.rest())
+        report("rest", cm.fit_rest(rest["trace"]))
+        offset = out["current_offset_a"].value
+        kv_m = self.vcm.get("force_constant_n_per_a")
+        kv = kv_m.value if kv_m is not None else m.force_constant_n_per_a
+        shots: list[dict[str, Any]] = []
+        for k, direction in enumerate((1.0, -1.0, 1.0, -1.0)):
+            start_n = 0.0
+            if k >= 2:  # a repeat starts at 60 % of the first shot's breakaway that way
+                first = shots[k - 2]
+                start_n = 0.6 * kv * abs(first["trace"].current_a[first["broke_at"] - 5] - offset)
+            shots.append(self.run("breakaway", cm.breakaway(m, direction, dt, start_n)))
+        # The coil: steps of under half the static friction's current, the table held.
+        broke_current = min(abs(s["trace"].current_a[s["broke_at"] - 5] - offset) for s in shots)
+        volts = 0.4 * broke_current * m.resistance_ohm
+        coil = self.run("coil", cm.coil_steps(volts))
+        report("coil", cm.fit_coil(coil["trace"], offset, dt))
+        r_ohm = out["coil_resistance_ohm"].value
+        report("vcm", self.vcm)
+        damping_m = self.vcm.get("vcm_damping_ns_per_m")
+        damping = damping_m.value if damping_m is not None else m.damping_ns_per_m
+        report(
+            "sliding",
+            cm.fit_sliding([s["trace"] for s in [*slides, *shots]], offset, kv, damping, dt),
+        )
+        static: dict[str, list[cm.Measured]] = {}
+        for s in shots:
+            for key, value in cm.fit_breakaway(s, offset, kv).items():
+                static.setdefault(key, []).append(value)
+        report("breakaway", {k: _mean(v) for k, v in static.items()})
+        self.centre(middle)
+        hold = SWITCHING_TUNINGS["hybrid"].ifc.hold_thrust_fraction
+        resolution = out["sensor_resolution_m"].value or m.sensor_resolution_m
+        for direction, name in ((1.0, "forward"), (-1.0, "backward")):
+            friction = out[f"kinetic_friction_{name}_n"].value
+            volts = hold * friction * r_ohm / kv
+            result = self.run("pulses", cm.pulses(volts, direction))
+            report(f"pulses {name}", cm.fit_pulses(result, resolution))
+        return out
+
+    def moves(
+        self, model: NominalModel, targets_m: list[float], window_s: float = 1.0
+    ) -> list[float]:
+        """Moves with the axis's servo on `model`: each one's time to "settled" (twice the
+        window for one that did not settle in it)."""
+        ring = TelemetryRing(1 << 14)
+        events: list[cmd.Event] = []
+        servo = Servo(self.stage, self.config, model, ring, events.append)
+        servo.observe(self.reading)
+        times = []
+        for j, target in enumerate(targets_m):
+            events.clear()
+            servo.command(cmd.Move(f"validate-{j}", target))
+            took = 2.0 * window_s
+            for k in range(round(window_s / TICK_S)):
+                servo.tick(self.reading)
+                self.stage.advance()
+                n = self.stage.collect()
+                if n:
+                    self.reading = self.stage.readings[n - 1]
+                self.ticks += 1
+                why = self.stop()
+                if why:
+                    self.stage.zero_drives()
+                    raise CommissioningStopped(f"commissioning stopped in validation: {why}")
+                ended = [e for e in events if isinstance(e, cmd.MoveEnded)]
+                if ended:
+                    if ended[0].status == "settled":
+                        took = (k + 1) * TICK_S
+                    break
+            times.append(took)
+        self.stage.zero_drives()
+        return times
+
+    def validate(
+        self, new: NominalModel, old: NominalModel, count: int = 12, seed: int = 7
+    ) -> dict[str, Any]:
+        """The same random moves with the model that ran before and the commissioned one; the
+        commissioned is kept only if it settles as many and its median is no higher."""
+        cfg = self.config
+        rng = np.random.default_rng(seed)
+        lo, hi = cfg.soft_min_m + 40e-6, cfg.soft_max_m - 40e-6
+        targets = [float(t) for t in rng.uniform(lo, hi, count)]
+        before = self.moves(old, targets)
+        after = self.moves(new, targets)
+
+        def settled(times: list[float]) -> int:
+            return sum(t < 2.0 for t in times)
+
+        keep = settled(after) >= settled(before) and float(np.median(after)) <= float(
+            np.median(before)
+        )
+        return {
+            "moves": count,
+            "nominal_median_s": float(np.median(before)),
+            "commissioned_median_s": float(np.median(after)),
+            "nominal_settled": settled(before),
+            "commissioned_settled": settled(after),
+            "kept": keep,
+        }
+
+
+def _mean(values: list[cm.Measured]) -> cm.Measured:
+    v = [m.value for m in values]
+    mean = sum(v) / len(v)
+    spread = (sum((x - mean) ** 2 for x in v) / max(len(v) - 1, 1)) ** 0.5
+    err = max(max(m.uncertainty for m in values) / len(v) ** 0.5, spread / len(v) ** 0.5)
+    return cm.Measured(mean, err, values[0].unit)

@@ -1,0 +1,91 @@
+"""A commissioned profile on a live console: `serve --profile` builds the axis's controller on
+it. On a stage with twice the reference friction the nominal model crawls (stick-slip); the
+commissioned one settles the same moves within a second."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.api.conftest import Server, move, wait_for_move, wait_for_state
+
+DOUBLE_FRICTION = "coulomb_friction_n = 5.0\nstatic_friction_n = 6.0\n"
+TARGETS_UM = (300.0, 120.0, 400.0)
+
+
+@pytest.fixture(scope="module")
+def plant_and_profile(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    folder = tmp_path_factory.mktemp("commissioned")
+    plant = folder / "sticky.toml"
+    plant.write_text(DOUBLE_FRICTION)
+    profile = folder / "sticky-profile.toml"
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "backend.cli",
+            "commission",
+            "--plant",
+            str(plant),
+            "--out",
+            str(profile),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    assert profile.is_file()
+    return plant, profile
+
+
+def _settle_times(server: Server) -> list[float | None]:
+    times: list[float | None] = []
+    with server.client() as api:
+        assert api.post("/lease/takeover").status_code == 200
+        wait_for_state(api, lambda s: s["mode"] in ("idle", "holding"), 10.0, "at rest")
+        for target in TARGETS_UM:
+            record = wait_for_move(api, move(api, target_um=target), timeout_s=15.0)
+            metrics = record["metrics"] or {}
+            times.append(metrics.get("settle_s") if record["status"] == "settled" else None)
+            wait_for_state(api, lambda s: s["mode"] in ("idle", "holding"), 10.0, "at rest")
+    return times
+
+
+def test_serve_with_a_profile_drives_the_stage_it_was_measured_on(
+    plant_and_profile: tuple[Path, Path], tmp_path: Path
+) -> None:
+    plant, profile = plant_and_profile
+    tuned = Server(
+        tmp_path / "tuned", "--no-viser", "--plant", str(plant), "--profile", str(profile)
+    )
+    try:
+        tuned_times = _settle_times(tuned)
+    finally:
+        tuned.terminate()
+    nominal = Server(tmp_path / "nominal", "--no-viser", "--plant", str(plant))
+    try:
+        nominal_times = _settle_times(nominal)
+    finally:
+        nominal.terminate()
+    assert all(t is not None and t <= 1.0 for t in tuned_times), tuned_times
+    assert sum(t is not None and t <= 1.0 for t in nominal_times) < len(TARGETS_UM), nominal_times
+
+
+def test_serve_with_a_bad_profile_exits_2_naming_it(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("version = 1\nstage = 3\nwhat = true\n")
+    done = subprocess.run(
+        [sys.executable, "-m", "backend.cli", "serve", "--port", "0", "--profile", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert done.returncode == 2, done.stderr
+    assert "--profile" in done.stderr and "what" in done.stderr, done.stderr

@@ -1,0 +1,117 @@
+"""Commissioning a simulated stage: the figures it measures are the plant's, the controller built
+on them drives a stage the nominal model cannot, a profile survives its file, and a stop or a
+jammed guide leaves the stage at rest with nothing changed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from backend.control import commissioning as cm
+from backend.control.model import NominalModel
+from backend.control.stage_profile import ProfileError, load_profile, model_from_profile
+from backend.hardware.sim_stage import Plant, SimulatedStage
+from backend.runtime import commands as cmd
+from backend.runtime.commission import Commissioning, CommissioningStopped
+from backend.scenario.commission import commission_plant
+from backend.scenario.runner import random_targets, run_moves
+
+REF = Plant.reference()
+DOUBLE_FRICTION = REF.replace(coulomb_friction_n=5.0, static_friction_n=6.0)
+
+
+@pytest.fixture(scope="module")
+def reference_profile():  # type: ignore[no-untyped-def]
+    return commission_plant(REF, seed=3)
+
+
+def test_commissioning_measures_the_plant_it_drives(reference_profile) -> None:  # type: ignore[no-untyped-def]
+    m = reference_profile.measured
+    expected = {
+        "total_mass_kg": (REF.shaft_mass_kg + REF.table_mass_kg, 0.02),
+        "kinetic_friction_forward_n": (REF.coulomb_friction_n, 0.02),
+        "kinetic_friction_backward_n": (REF.coulomb_friction_n, 0.02),
+        "static_friction_forward_n": (REF.static_friction_n, 0.02),
+        "static_friction_backward_n": (REF.static_friction_n, 0.02),
+        "presliding_stiffness_forward_n_per_m": (REF.bristle_stiffness_n_per_m, 0.05),
+        "coil_resistance_ohm": (REF.coil_resistance_ohm, 0.05),
+        "coil_inductance_h": (REF.coil_inductance_h, 0.05),
+        "force_constant_n_per_a": (REF.force_constant_n_per_a, 0.02),
+    }
+    for key, (true, rel) in expected.items():
+        assert m[key].value == pytest.approx(true, rel=rel), key
+        assert m[key].uncertainty > 0.0, f"{key} has no uncertainty"
+    assert m["sensor_resolution_m"].value == pytest.approx(REF.sensor_resolution_m, rel=1e-6)
+    assert reference_profile.stage_time_s <= 60.0
+
+
+def test_a_profile_survives_its_file_and_bad_ones_are_refused_naming_the_key(
+    reference_profile,
+    tmp_path: Path,  # type: ignore[no-untyped-def]
+) -> None:
+    path = tmp_path / "stage.toml"
+    reference_profile.save(path)
+    again = load_profile(path)
+    assert again.measured == reference_profile.measured
+    assert again.model == reference_profile.model
+    assert model_from_profile(again) == model_from_profile(reference_profile)
+    text = path.read_text()
+    for bad, named in (
+        (text.replace("version = 1", "version = 7"), "version"),
+        ("what = 1\n" + text, "what"),
+        (
+            text.replace(
+                "[measured.total_mass_kg]\nvalue = ", "[measured.total_mass_kg]\nvalue = -"
+            ),
+            "total_mass_kg",
+        ),
+        ("version = 1\n[measured.table_colour]\nvalue = 1.0\n", "table_colour"),
+    ):
+        path.write_text(bad)
+        with pytest.raises(ProfileError, match=named):
+            load_profile(path)
+
+
+def test_the_commissioned_model_drives_a_stage_with_twice_the_friction() -> None:
+    profile = commission_plant(DOUBLE_FRICTION, seed=2)
+    assert profile.model == "commissioned", profile.validation
+    model = model_from_profile(profile)
+    assert model.coulomb_friction_n == pytest.approx(5.0, rel=0.02)
+    targets = random_targets(12, 4)
+    nominal = run_moves("hybrid", targets, 1.2, params=DOUBLE_FRICTION, seed=4, start_m=250e-6)
+    tuned = run_moves(
+        "hybrid", targets, 1.2, params=DOUBLE_FRICTION, seed=4, start_m=250e-6, model=model
+    )
+
+    def within_1_s(moves: list) -> int:  # type: ignore[type-arg]
+        return sum(m.settle_s is not None and m.settle_s <= 1.0 for m in moves)
+
+    assert within_1_s(tuned.moves) == len(targets)
+    assert within_1_s(nominal.moves) < len(targets) // 2
+
+
+def test_a_stop_mid_commissioning_leaves_the_drives_at_zero() -> None:
+    stage = SimulatedStage(REF, seed=0)
+    config = cmd.ServoConfig.for_sensor(REF.sensor_min_m, REF.sensor_max_m)
+    ticks = {"n": 0}
+
+    def stop() -> str | None:
+        ticks["n"] += 1
+        return "operator pressed Stop" if ticks["n"] > 1500 else None  # in the breakaway ramps
+
+    run = Commissioning(stage, config, stop=stop)
+    with pytest.raises(CommissioningStopped, match="operator pressed Stop"):
+        run.measure()
+    assert stage.vcm_voltage_v == 0.0 and stage.pzt_voltage_v == 0.0
+
+
+def test_a_jammed_guide_stops_commissioning_naming_the_experiment() -> None:
+    jammed = REF.replace(coulomb_friction_n=40.0, static_friction_n=48.0)
+    stage = SimulatedStage(jammed, seed=0, initial_position_m=240e-6)
+    config = cmd.ServoConfig.for_sensor(REF.sensor_min_m, REF.sensor_max_m)
+    run = Commissioning(stage, config, NominalModel.reference())
+    run.run("rest", cm.rest())
+    with pytest.raises(cm.CommissioningError, match="breakaway forward: the table did not move"):
+        run.run("breakaway", cm.breakaway(NominalModel.reference(), 1.0, stage.tick_s))
+    assert stage.vcm_voltage_v == 0.0
