@@ -53,6 +53,8 @@ def _settle_times(server: Server) -> list[float | None]:
             record = wait_for_move(api, move(api, target_um=target), timeout_s=15.0)
             metrics = record["metrics"] or {}
             times.append(metrics.get("settle_s") if record["status"] == "settled" else None)
+            if api.get("/state").json()["mode"] == "fault":  # a move that timed out latches
+                assert api.post("/reset").status_code == 202
             wait_for_state(api, lambda s: s["mode"] in ("idle", "holding"), 10.0, "at rest")
     return times
 
