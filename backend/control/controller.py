@@ -59,6 +59,12 @@ class Controller(Protocol):
     def replan(self, position_m: float, current_a: float) -> None: ...
     def halt_point(self, position_m: float) -> float: ...
     def stop_point(self, max_decel_m_s2: float = 0.5) -> float: ...
+    def learned(self) -> dict[str, float]:
+        """What it has learned about this stage online (friction, PZT step gains), by name."""
+
+    def adopt(self, learned: dict[str, float]) -> None:
+        """Start from what an earlier controller of this stage learned (names it does not use
+        are ignored)."""
 
 
 def make_controller(name: str, model: NominalModel, dt_s: float) -> Controller:

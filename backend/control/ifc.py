@@ -94,6 +94,14 @@ class ImpactForceController:
     def locked(self) -> bool:
         return self._phase == LOCKED
 
+    @property
+    def step_gains_m(self) -> tuple[float, float]:
+        """The step model's gain k, forward and backward, as learned from the pulses fired."""
+        return self._k[0], self._k[1]
+
+    def set_step_gains(self, forward_m: float, backward_m: float) -> None:
+        self._k[0], self._k[1] = forward_m, backward_m
+
     def set_friction_estimate(self, coulomb_n: float) -> None:
         self._coulomb_n = coulomb_n
 

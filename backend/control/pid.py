@@ -84,6 +84,12 @@ class PidController:
     def velocity_m_per_s(self) -> float:
         return self._observer.velocity
 
+    def learned(self) -> dict[str, float]:
+        return {}  # it learns nothing online
+
+    def adopt(self, learned: dict[str, float]) -> None:
+        pass  # its friction feedforward is the model's
+
     def reset(self, position_m: float) -> None:
         self._observer.reset(position_m)
         self.target_m = position_m

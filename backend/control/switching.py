@@ -140,6 +140,25 @@ class SwitchingController:
     def pulses(self) -> int:
         return self._ifc.pulses
 
+    def learned(self) -> dict[str, float]:
+        fwd, bwd = self._ifc.step_gains_m
+        return {
+            "coulomb_friction_n": self._friction_n,
+            "friction_weight": self._friction_w,
+            "pzt_step_gain_forward_m": fwd,
+            "pzt_step_gain_backward_m": bwd,
+        }
+
+    def adopt(self, learned: dict[str, float]) -> None:
+        if "coulomb_friction_n" in learned:
+            self._friction_n = learned["coulomb_friction_n"]
+            self._friction_w = learned.get("friction_weight", self._friction_w)
+        fwd, bwd = self._ifc.step_gains_m
+        self._ifc.set_step_gains(
+            learned.get("pzt_step_gain_forward_m", fwd),
+            learned.get("pzt_step_gain_backward_m", bwd),
+        )
+
     def reset(self, position_m: float) -> None:
         self._observer.reset(position_m)
         self.mode = IDLE

@@ -56,6 +56,7 @@ class Servo:
         self.ring = ring if ring is not None else TelemetryRing()
         self._emit = emit or (lambda _event: None)
         self.controller: Controller = make_controller(config.controller, model, self.tick_s)
+        self._learned: dict[str, float] = {}  # carried across controller changes
         # On a board with a horizon, readings further apart than it mean the board stopped.
         gap_limit = max(stage.horizon_ticks, 3) * self.tick_s
         self.supervisor = Supervisor(self.tick_s, gap_limit)
@@ -235,7 +236,11 @@ class Servo:
                     )
                 )
                 return
+            # What the old one learned about this stage goes on with the new one (a PID in
+            # between learns nothing and keeps what was learned before it).
+            self._learned.update(self.controller.learned())
             self.controller = make_controller(new.controller, self.model, self.tick_s)
+            self.controller.adopt(self._learned)
             self.controller.reset(self.position_m)
             if self.mode == Mode.HOLDING:
                 self.controller.set_target(self.target_m, self.position_m, self.current_a)

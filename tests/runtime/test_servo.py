@@ -273,3 +273,22 @@ def test_moves_stopped_midway_teach_the_friction_the_table_has(scale: float) -> 
     assert learned == pytest.approx(plant.coulomb_friction_n, rel=0.05)
     ended = run.settle(470e-6, seconds=1.5)
     assert ended.status == "settled"
+
+
+def test_what_the_controller_learned_survives_a_change_of_controller() -> None:
+    """On a stage with 30 % more friction than the model, the friction learned under `hybrid`
+    goes on under `paper` and back, through a PID that learns nothing."""
+    from dataclasses import replace
+
+    from sim import StageParams
+
+    ref = StageParams.reference()
+    plant = replace(ref, coulomb_friction_n=3.25, static_friction_n=3.9)
+    run = Lockstep(start_m=100e-6, seed=1, plant=plant)
+    assert run.settle(400e-6).status == "settled"
+    learned = run.servo.controller.learned()
+    assert learned["coulomb_friction_n"] == pytest.approx(3.25, rel=0.03)
+    for controller in ("paper", "pid", "hybrid"):
+        assert run.configure(controller=controller).ok
+    assert run.servo.controller.name == "hybrid"
+    assert run.servo.controller.learned() == learned
