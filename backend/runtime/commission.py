@@ -9,7 +9,6 @@ It runs in lockstep: over a simulated stage in simulated time (`backend.scenario
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable
 from typing import Any
@@ -25,7 +24,6 @@ from backend.runtime.servo import Servo
 from backend.runtime.telemetry import TelemetryRing
 
 MARGIN_M = 20e-6  # an experiment stops this far inside a soft limit
-GO_TO_TOLERANCE_M = 5e-6
 BACK_M = 10e-6  # a table released springs back its presliding (a few um): not a runaway
 
 
@@ -131,45 +129,6 @@ class Commissioning:
             f"shots (it is at {self.reading.position_m * 1e6:.1f} um)"
         )
 
-    def go_to(self, target_m: float) -> None:
-        """A move with the axis's own servo (the reference model's controller)."""
-        ring = TelemetryRing(1 << 14)
-        events: list[cmd.Event] = []
-        # Near is enough (the experiments need room, not nanometres): a stage the nominal model
-        # drives badly (twice its friction) still gets there.
-        loose = dataclasses.replace(self.config, tolerance_m=GO_TO_TOLERANCE_M)
-        servo = Servo(self.stage, loose, self.model, ring, events.append)
-        servo.observe(self.reading)
-        servo.command(cmd.Move("commission", target_m))
-        ended: list[cmd.MoveEnded] = []
-        for _ in range(5000):
-            servo.tick(self.reading)
-            self.stage.advance()
-            n = self.stage.collect()
-            if n:
-                self.reading = self.stage.readings[n - 1]
-            self.ticks += 1
-            why = self.stop()
-            if why:
-                self.stage.zero_drives()
-                raise CommissioningStopped(f"commissioning stopped on the way to the middle: {why}")
-            ended = [e for e in events if isinstance(e, cmd.MoveEnded)]
-            if ended:
-                if ended[0].status != "settled":
-                    raise CommissioningStopped(
-                        f"commissioning could not reach the middle of the range: {ended[0].reason}"
-                    )
-                break
-        if not ended:
-            self.stage.zero_drives()
-            raise CommissioningStopped(
-                "commissioning could not bring the table to the middle of the range in 5 s "
-                f"(it is at {self.reading.position_m * 1e6:.1f} um)"
-            )
-        self.stage.zero_drives()
-        for _ in range(250):  # no thrust, and the coil's current decayed (L/R is ~26 ms)
-            self._step(0.0, 0.0)
-
     def measure(self) -> dict[str, cm.Measured]:
         m = self.model
         dt = self.stage.tick_s
@@ -238,16 +197,7 @@ class Commissioning:
             servo.command(cmd.Move(f"validate-{j}", target))
             took = 2.0 * window_s
             for k in range(round(window_s / TICK_S)):
-                servo.tick(self.reading)
-                self.stage.advance()
-                n = self.stage.collect()
-                if n:
-                    self.reading = self.stage.readings[n - 1]
-                self.ticks += 1
-                why = self.stop()
-                if why:
-                    self.stage.zero_drives()
-                    raise CommissioningStopped(f"commissioning stopped in validation: {why}")
+                self._servo_tick(servo)
                 ended = [e for e in events if isinstance(e, cmd.MoveEnded)]
                 if ended:
                     if ended[0].status == "settled":
@@ -256,6 +206,18 @@ class Commissioning:
             times.append(took)
         self.stage.zero_drives()
         return times
+
+    def _servo_tick(self, servo: Servo) -> None:
+        servo.tick(self.reading)
+        self.stage.advance()
+        n = self.stage.collect()
+        if n:
+            self.reading = self.stage.readings[n - 1]
+        self.ticks += 1
+        why = self.stop()
+        if why:
+            self.stage.zero_drives()
+            raise CommissioningStopped(f"commissioning stopped in validation: {why}")
 
     def validate(
         self, new: NominalModel, old: NominalModel, count: int = 12, seed: int = 7

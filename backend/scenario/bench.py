@@ -19,14 +19,18 @@ from backend.scenario.runner import paper_targets, random_targets, run_moves, wa
 PAPER_FORWARD_S, PAPER_BACKWARD_S = 1.28, 1.43
 
 
+def friction_scaled(scale: float, plant: Plant | None = None) -> Plant:
+    """The plant (the reference by default) with its dry friction, static and kinetic, scaled."""
+    ref = plant or Plant.reference()
+    return ref.replace(
+        coulomb_friction_n=ref.coulomb_friction_n * scale,
+        static_friction_n=ref.static_friction_n * scale,
+    )
+
+
 def robustness_plants() -> dict[str, Plant]:
     ref = Plant.reference()
-
-    def friction(scale: float) -> Plant:
-        return ref.replace(
-            coulomb_friction_n=ref.coulomb_friction_n * scale,
-            static_friction_n=ref.static_friction_n * scale,
-        )
+    friction = friction_scaled
 
     return {
         "friction -30%": friction(0.7),

@@ -17,6 +17,7 @@ from backend.control.stage_profile import StageProfile, model_from_profile
 from backend.hardware.sim_stage import Plant, SimulatedStage
 from backend.runtime import commands as cmd
 from backend.runtime.commission import Commissioning
+from backend.scenario.bench import friction_scaled
 from backend.scenario.identify import identify
 from backend.scenario.runner import random_targets, run_moves
 
@@ -81,13 +82,7 @@ def commission_plant(
 def bench_plants() -> dict[str, Plant]:
     """Stages as real ones differ from the reference: friction, mass, motor, PZT, guide."""
     ref = Plant.reference()
-
-    def friction(scale: float) -> Plant:
-        return ref.replace(
-            coulomb_friction_n=ref.coulomb_friction_n * scale,
-            static_friction_n=ref.static_friction_n * scale,
-        )
-
+    friction = friction_scaled
     return {
         "reference": ref,
         "friction x0.5": friction(0.5),
