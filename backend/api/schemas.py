@@ -212,6 +212,9 @@ class State(BaseModel):
 class AxisInfo(BaseModel):
     name: str
     stage: str = Field(description='"sim", or the board\'s URL')
+    model: str = Field(
+        description='what its controller is built on: "nominal", or the commissioned profile'
+    )
     config: ConfigView
     state: State
 

@@ -122,8 +122,10 @@ class Axis:
         on_move_finished: Callable[[MoveRecord], None] | None = None,
         on_replay: Callable[[str, dict[str, Any]], None] | None = None,
         model: NominalModel | None = None,
+        model_source: str = "nominal",
     ) -> None:
         self.name = name
+        self.model_source = model_source
         self.stage_spec = stage
         self.config = config
         self.sensor_min_m, self.sensor_max_m = sensor_range_m

@@ -78,6 +78,7 @@ class AxisSpec:
     sensor_range_m: tuple[float, float]
     config: ServoConfig
     model: NominalModel | None = None  # from a profile; None: the nominal model
+    model_source: str = "nominal"  # what the controller is built on, as /axes says it
 
     @classmethod
     def build(
@@ -115,12 +116,15 @@ class AxisSpec:
             horizon_ticks=horizon_ms,
         )
         model = None
+        source = "nominal"
         if profile_path is not None:
             try:
-                model = model_from_profile(load_profile(profile_path))
+                profile = load_profile(profile_path)
             except ProfileError as exc:
                 raise ConfigError(f"{key('profile')}: {exc}") from None
-        return cls(name, stage, (lo, hi), config, model)
+            model = model_from_profile(profile)
+            source = f"profile {profile_path} ({profile.model} model, {profile.created})"
+        return cls(name, stage, (lo, hi), config, model, source)
 
 
 def _servo_config(

@@ -77,6 +77,7 @@ class ConsoleService:
                 self.recorder.move_finished,
                 self._write_replay,
                 spec.model,
+                spec.model_source,
             )
         self.first = self.axes[first.name]
         self.lease = ControlLease(self.audit)

@@ -134,6 +134,7 @@ def test_the_axes_are_listed_in_the_order_given_with_their_own_config(api: httpx
     axes = api.get("/axes").json()
     assert [a["name"] for a in axes] == AXES
     assert all(a["stage"] == "sim" and a["state"]["mode"] in ("idle", "holding") for a in axes)
+    assert all(a["model"] == "nominal" for a in axes)  # no profile given
     by_name = {a["name"]: a for a in axes}
     assert by_name["z"]["config"]["soft_min_um"] == pytest.approx(10.0)
     assert by_name["x"]["config"]["soft_min_um"] == pytest.approx(-5.0)

@@ -67,6 +67,9 @@ def test_serve_with_a_profile_drives_the_stage_it_was_measured_on(
         tmp_path / "tuned", "--no-viser", "--plant", str(plant), "--profile", str(profile)
     )
     try:
+        with tuned.client() as api:
+            axes = api.get("/axes").json()
+        assert axes[0]["model"].startswith(f"profile {profile} (commissioned model"), axes[0]
         tuned_times = _settle_times(tuned)
     finally:
         tuned.terminate()

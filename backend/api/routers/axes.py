@@ -22,6 +22,7 @@ def axes(service: ServiceDep) -> list[dict[str, Any]]:
         {
             "name": name,
             "stage": axis.stage_spec.url,
+            "model": axis.model_source,
             "config": service.config(name),
             "state": service.state(name),
         }
