@@ -186,13 +186,13 @@ def fit_rest(trace: Trace) -> dict[str, Measured]:
     if x.size < 50 or not np.all(np.isfinite(x)):
         raise CommissioningError("rest: the sensor gave no steady reading")
     steps = np.abs(np.diff(np.unique(x)))
-    quantum = float(np.min(steps)) if steps.size else math.nan
+    quantum = float(np.min(steps)) if steps.size else 0.0  # 0: the reading never changed
     # From the differences of successive readings: a table still relaxing its presliding
     # after the thrust went to zero drifts by micrometres, which is not noise.
     noise = float(np.std(np.diff(x))) / math.sqrt(2.0)
     return {
         "sensor_noise_m": Measured(noise, noise / math.sqrt(2 * x.size), "m"),
-        "sensor_resolution_m": Measured(quantum, 0.0, "m") if steps.size else Measured(0, 0, "m"),
+        "sensor_resolution_m": Measured(quantum, 0.0, "m"),
         "current_offset_a": Measured(float(np.mean(i)), float(np.std(i)) / math.sqrt(i.size), "A"),
     }
 

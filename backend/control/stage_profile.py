@@ -64,10 +64,6 @@ class StageProfile:
     validation: dict[str, Any] = field(default_factory=dict)
     version: int = PROFILE_VERSION
 
-    def value(self, key: str) -> float | None:
-        m = self.measured.get(key)
-        return None if m is None else m.value
-
     def to_toml(self) -> str:
         doc: dict[str, Any] = {
             "version": self.version,

@@ -39,11 +39,11 @@ STAGE_REACHED_M = 0.5e-6  # an intermediate step counts as reached this close, a
 # later long move of the console crawled at 80 um/s (1.0 N learned: 10 -> 470 um not done in
 # 5 s). Over 9 ms the 10 nm steps of the sensor make less than 0.01 N of it.
 FRICTION_WINDOW_TICKS = 9  # odd
-FRICTION_SAMPLES_KEPT = 50.0
+FRICTION_SAMPLES_KEPT = 50.0  # the estimate averages about this many ticks' figures
 # Learned from sliding faster than this many Stribeck velocities: a table that stick-slips on
-# more friction than the model's slips at 1.5-3 mm/s, and learned only above 3 mm/s it never
-# learned it (median settle 0.51 s with 30 % more friction, 0.21 s learned).
-LEARN_SPEED_STRIBECKS = 1.0  # the estimate averages about this many ticks' figures
+# more friction than the model's slips at 1-3 mm/s, and learned only above 3 mm/s it never
+# learned it (median settle 0.51 s with 30 % more friction, 0.17 s learned).
+LEARN_SPEED_STRIBECKS = 1.0
 
 
 @dataclass(frozen=True, slots=True)

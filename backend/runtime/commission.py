@@ -1,7 +1,8 @@
-"""Commissioning on a stage: the axis's servo takes the table to the middle of its soft range,
+"""Commissioning on a stage: breakaway shots take the table to the middle of its soft range,
 then the experiments of `backend.control.commissioning` drive it tick by tick, every tick
 checked against the soft limits, the stage's faults and a stop request; the drives go to zero
-after each experiment and on any stop. The fits make a `StageProfile`.
+after each experiment and on any stop. Last, validation moves with the axis's servo compare the
+measured model with the nominal one.
 
 It runs in lockstep: over a simulated stage in simulated time (`backend.scenario.commission`:
 `piezo-console commission --plant` and `bench commission`).
@@ -24,6 +25,7 @@ from backend.runtime.servo import Servo
 from backend.runtime.telemetry import TelemetryRing
 
 MARGIN_M = 20e-6  # an experiment stops this far inside a soft limit
+VALIDATION_WINDOW_S = 1.0  # a validation move not settled within it counts as not settled
 BACK_M = 10e-6  # a table released springs back its presliding (a few um): not a runaway
 
 
@@ -73,6 +75,10 @@ class Commissioning:
             self._pulse_id += 1
             plan.pulse_id = self._pulse_id
         self.stage.send(plan)
+        self._advance()
+
+    def _advance(self) -> None:
+        """One tick of the stage, and its newest reading."""
         self.stage.advance()
         n = self.stage.collect()
         if n:
@@ -151,11 +157,10 @@ class Commissioning:
         for k, direction in enumerate((1.0, -1.0, 1.0, -1.0)):
             start_n = 0.0
             if k >= 2:  # a repeat starts at 60 % of the first shot's breakaway that way
-                first = shots[k - 2]
-                start_n = 0.6 * kv * abs(first["trace"].current_a[first["broke_at"] - 5] - offset)
+                start_n = 0.6 * kv * _broke_current(shots[k - 2], offset)
             shots.append(self.run("breakaway", cm.breakaway(m, direction, dt, start_n)))
         # The coil: steps of under half the static friction's current, the table held.
-        broke_current = min(abs(s["trace"].current_a[s["broke_at"] - 5] - offset) for s in shots)
+        broke_current = min(_broke_current(s, offset) for s in shots)
         volts = 0.4 * broke_current * m.resistance_ohm
         coil = self.run("coil", cm.coil_steps(volts))
         report("coil", cm.fit_coil(coil["trace"], offset, dt))
@@ -186,7 +191,7 @@ class Commissioning:
         self, model: NominalModel, targets_m: list[float], window_s: float = 1.0
     ) -> list[float]:
         """Moves with the axis's servo on `model`: each one's time to "settled" (twice the
-        window for one that did not settle in it)."""
+        window for one that did not settle within it)."""
         ring = TelemetryRing(1 << 14)
         events: list[cmd.Event] = []
         servo = Servo(self.stage, self.config, model, ring, events.append)
@@ -209,11 +214,7 @@ class Commissioning:
 
     def _servo_tick(self, servo: Servo) -> None:
         servo.tick(self.reading)
-        self.stage.advance()
-        n = self.stage.collect()
-        if n:
-            self.reading = self.stage.readings[n - 1]
-        self.ticks += 1
+        self._advance()
         why = self.stop()
         if why:
             self.stage.zero_drives()
@@ -228,11 +229,12 @@ class Commissioning:
         rng = np.random.default_rng(seed)
         lo, hi = cfg.soft_min_m + 40e-6, cfg.soft_max_m - 40e-6
         targets = [float(t) for t in rng.uniform(lo, hi, count)]
-        before = self.moves(old, targets)
-        after = self.moves(new, targets)
+        window = VALIDATION_WINDOW_S
+        before = self.moves(old, targets, window)
+        after = self.moves(new, targets, window)
 
         def settled(times: list[float]) -> int:
-            return sum(t < 2.0 for t in times)
+            return sum(t <= window for t in times)
 
         keep = settled(after) >= settled(before) and float(np.median(after)) <= float(
             np.median(before)
@@ -245,6 +247,11 @@ class Commissioning:
             "commissioned_settled": settled(after),
             "kept": keep,
         }
+
+
+def _broke_current(shot: dict[str, Any], offset_a: float) -> float:
+    """The coil current (less the monitor's offset) as the shot's table started to slide."""
+    return abs(shot["trace"].current_a[shot["broke_at"] - 5] - offset_a)
 
 
 def _mean(values: list[cm.Measured]) -> cm.Measured:
