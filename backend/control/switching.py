@@ -64,6 +64,7 @@ class SwitchingController:
         "_final_m",
         "_friction_n",
         "_friction_w",
+        "_furthest_m",
         "_ifc",
         "_jogging",
         "_model",
@@ -104,6 +105,7 @@ class SwitchingController:
         self._win_dir = 0.0
         self._still = 0
         self._jogging = False
+        self._furthest_m = 0.0  # a jog's furthest reading in its direction (see halt_point)
         self._final_m = math.nan  # the operator's target while stepping toward it near an end
         self._current_a = 0.0
         self.mode: Mode = IDLE
@@ -198,6 +200,7 @@ class SwitchingController:
             jog_velocity_m_s=velocity_m_s,
         )
         self._jogging = True
+        self._furthest_m = position_m
         self._final_m = math.nan
         self.mode = ROUGH
 
@@ -217,7 +220,12 @@ class SwitchingController:
             return position_m
         d = self._rough.direction
         v = max(d * self._observer.velocity, 0.0)
-        return position_m + d * v * v / (2.0 * HALT_DECEL_M_S2)
+        point = position_m + d * v * v / (2.0 * HALT_DECEL_M_S2)
+        # A slow jog stick-slips: the table lurches past its reference and is pulled back by a
+        # micrometre. Its stop holds where it had got to, not behind (seen: 1 um back).
+        if self._jogging and d * (self._furthest_m - point) > 0.0:
+            point = self._furthest_m
+        return point
 
     def set_target(
         self, target_m: float, position_m: float, current_a: float, halt: bool = False
@@ -287,6 +295,9 @@ class SwitchingController:
         if self.mode == ROUGH:
             self._learn_friction(position_m, v, current_a)
             if self._jogging:
+                d = self._rough.direction
+                if d * (position_m - self._furthest_m) > 0.0:
+                    self._furthest_m = position_m
                 self.target_m = self._rough.reference_m
                 self.vcm_voltage_v = self._rough.update(
                     obs.position, v, self._acceleration(v, current_a), current_a
