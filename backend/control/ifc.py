@@ -9,6 +9,12 @@ Near the target the table is positioned by trimming the thrust: while the fricti
 the table moves by dF / sigma0, smoothly and with the DAC's resolution (about 0.2 nm). The trim
 also takes back an overshoot; an overshoot beyond its reach reverses the thrust and repeats the
 approach from the other side.
+
+A slow continuous jog is a train of such impacts under the hold thrust: each PZT period a pulse
+sized to catch the table up with a reference running at the jog's velocity (at most one step
+behind it). Tracked by the VCM alone, a jog this slow stick-slips in lurches of micrometres
+(friction falls with speed below the Stribeck velocity); stepped, it moves in steps of tens of
+nanometres and a stop holds within a step of where it landed.
 """
 
 from __future__ import annotations
@@ -20,6 +26,12 @@ from backend.control.forcing import CoilForcing
 from backend.control.model import NominalModel
 
 SETTLE, DECIDE, AFTER_PULSE, LOCKED = 0, 1, 2, 3
+# A stepping jog fires once its reference is this far ahead (slower jogs fire less often: a
+# step under the sensor's few counts cannot be measured to learn the step model from).
+JOG_MIN_STEP_M = 40e-9
+# Its reference runs at most this far ahead of the table (a table the pulses cannot keep up
+# with is not chased by a reference running away from it).
+JOG_LEAD_MAX_M = 1e-6
 
 
 @dataclass(frozen=True, slots=True)
@@ -48,8 +60,11 @@ class ImpactForceController:
         "_avg",
         "_avg_i",
         "_coulomb_n",
+        "_dt",
         "_force_n",
         "_forcing",
+        "_jog_ref_m",
+        "_jog_v",
         "_k",
         "_model",
         "_phase",
@@ -77,6 +92,9 @@ class ImpactForceController:
         self._stiffness = model.bristle_stiffness_n_per_m
         self._trim_df = 0.0
         self._trim_y0 = 0.0
+        self._dt = dt_s
+        self._jog_v = 0.0
+        self._jog_ref_m = 0.0
         tau_l = model.coil_time_constant_s
         self._forcing = CoilForcing(tau_l, tuning.forcing_time_constant_s, dt_s)
         self._phase = SETTLE
@@ -105,9 +123,27 @@ class ImpactForceController:
     def set_friction_estimate(self, coulomb_n: float) -> None:
         self._coulomb_n = coulomb_n
 
+    @property
+    def jog_reference_m(self) -> float:
+        return self._jog_ref_m
+
     def start(self, target_m: float, position_m: float, current_a: float) -> None:
-        """Enter the precision state with the coil carrying current_a (measured)."""
-        self.direction = 1.0 if target_m >= position_m else -1.0
+        """Enter the precision state with the coil carrying current_a (measured). A target
+        where the table is (a stop) keeps the thrust's direction: reversing it shifts a table
+        in presliding by micrometres."""
+        self._jog_v = 0.0
+        if target_m != position_m:
+            self.direction = 1.0 if target_m >= position_m else -1.0
+        self._begin(position_m, current_a)
+
+    def jog(self, velocity_m_s: float, position_m: float, current_a: float) -> None:
+        """A stepping jog at velocity_m_s (not 0) until the next start()."""
+        self._jog_v = velocity_m_s
+        self._jog_ref_m = position_m
+        self.direction = 1.0 if velocity_m_s > 0.0 else -1.0
+        self._begin(position_m, current_a)
+
+    def _begin(self, position_m: float, current_a: float) -> None:
         # The forcing lead starts from the coil's present current, not from the last command.
         self._forcing.reset(current_a * self._model.resistance_ohm)
         self._trim_df = 0.0
@@ -139,6 +175,10 @@ class ImpactForceController:
         self._avg_i = (self._avg_i + 1) % len(self._avg)
         self.pulse_amplitude_v = 0.0
         self._ticks += 1
+        if self._jog_v != 0.0:
+            self._jog_step(position_m, still)
+            self._drive_vcm()
+            return
         if self._phase == SETTLE and self._ticks >= tune.settle_ticks and still:
             self._phase = DECIDE
         elif self._phase == AFTER_PULSE and self._ticks >= tune.pzt_period_ticks:
@@ -151,6 +191,29 @@ class ImpactForceController:
         if self._phase == DECIDE:
             self._decide(target_m)
         self._drive_vcm()
+
+    def _jog_step(self, position_m: float, still: bool) -> None:
+        """One tick of a stepping jog: the reference runs on; once a period after the last
+        pulse, a pulse that brings the table to where the reference will be a period on."""
+        tune = self._tune
+        d = self.direction
+        y = self._average()
+        ref = self._jog_ref_m + self._jog_v * self._dt
+        if d * (ref - y) > JOG_LEAD_MAX_M:
+            ref = y + d * JOG_LEAD_MAX_M
+        self._jog_ref_m = ref
+        if self._phase == SETTLE:
+            if self._ticks < tune.settle_ticks or not still:
+                return
+            self._phase = DECIDE
+        elif self._phase == AFTER_PULSE:
+            if self._ticks < tune.pzt_period_ticks:
+                return
+            self._learn(d * (y - self._y_before))
+            self._phase = DECIDE
+        wanted = d * (ref - y) + abs(self._jog_v) * tune.pzt_period_ticks * self._dt
+        if wanted >= JOG_MIN_STEP_M:
+            self._fire(wanted, y)
 
     def _decide(self, target_m: float) -> None:
         tune = self._tune

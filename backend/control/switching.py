@@ -44,6 +44,10 @@ FRICTION_SAMPLES_KEPT = 50.0  # the estimate averages about this many ticks' fig
 # more friction than the model's slips at 1-3 mm/s, and learned only above 3 mm/s it never
 # learned it (median settle 0.51 s with 30 % more friction, 0.17 s learned).
 LEARN_SPEED_STRIBECKS = 1.0
+# A continuous jog this slow or slower steps on the PZT (ImpactForceController.jog): on the VCM
+# alone it stick-slips, in lurches of several micrometres at 10 um/s (a stop in one held 6 um
+# from where the table had been when it was asked). Faster ones track a ramp on the VCM.
+STEP_JOG_MAX_M_S = 100e-6
 
 
 @dataclass(frozen=True, slots=True)
@@ -188,7 +192,17 @@ class SwitchingController:
         return self._still >= self._tune.standstill_ticks
 
     def jog(self, velocity_m_s: float, position_m: float, current_a: float) -> None:
-        """Move at a velocity until the next set_target (which also ends the jog)."""
+        """Move at a velocity until the next set_target (which also ends the jog): stepping on
+        the PZT up to STEP_JOG_MAX_M_S, on the VCM beyond."""
+        self._jogging = True
+        self._furthest_m = position_m
+        self._final_m = math.nan
+        if abs(velocity_m_s) <= STEP_JOG_MAX_M_S:
+            self._ifc.set_friction_estimate(self._friction_n)
+            self._ifc.jog(velocity_m_s, position_m, current_a)
+            self.target_m = position_m
+            self.mode = PRECISION
+            return
         m = self._model
         static = m.static_friction_n * self._friction_n / m.coulomb_friction_n
         self._rough.start(
@@ -199,9 +213,6 @@ class SwitchingController:
             static,
             jog_velocity_m_s=velocity_m_s,
         )
-        self._jogging = True
-        self._furthest_m = position_m
-        self._final_m = math.nan
         self.mode = ROUGH
 
     def stop_point(self, max_decel_m_s2: float = 0.5) -> float:
@@ -232,7 +243,9 @@ class SwitchingController:
     ) -> None:
         """A new target: rough if far or moving, else straight to precision. Near a sensor end,
         approached from inside, through a waypoint and precision steps (see END_GUARD_M). A
-        halt (a stop to its halt_point) brakes and never breaks away (see RoughMove.start)."""
+        halt (a stop to its halt_point) brakes and never breaks away (see RoughMove.start);
+        a stepping jog's stop holds in precision where the table is."""
+        stepping = self._jogging and self.mode == PRECISION
         self._jogging = False
         self._final_m = math.nan
         m = self._model
@@ -249,9 +262,8 @@ class SwitchingController:
             else:
                 target_m = self._next_stage(position_m)
         self.target_m = target_m
-        if (
-            abs(target_m - position_m) < self._tune.switch_error_m
-            and self._still >= self._tune.standstill_ticks
+        if abs(target_m - position_m) < self._tune.switch_error_m and (
+            self._still >= self._tune.standstill_ticks or stepping
         ):
             self._enter_precision(position_m, current_a)
         else:
@@ -327,6 +339,9 @@ class SwitchingController:
             ifc.update(self.target_m, position_m, self._still >= tune.standstill_ticks)
             self.vcm_voltage_v = ifc.vcm_voltage_v
             self.pulse_amplitude_v = ifc.pulse_amplitude_v
+            if self._jogging:  # stepping
+                self.target_m = ifc.jog_reference_m
+                return
             # Once in position, fine trims within the tolerance keep it holding: precision is
             # re-entered only when the table is disturbed beyond it.
             within = abs(self.target_m - position_m) <= HOLD_TOLERANCE_M

@@ -11,6 +11,7 @@ import pytest
 
 from backend.records import Mode
 from backend.runtime import commands as cmd
+from backend.scenario.commission import bench_plants
 from tests.runtime.harness import BoardRun, Lockstep
 
 
@@ -187,6 +188,47 @@ def test_a_stop_in_a_slow_jogs_stick_slip_halts_the_table_where_it_is(
     assert max(positions) - at_stop < 2.0e-6, f"ran {(max(positions) - at_stop) * 1e6:.2f} um on"
     assert run.servo.mode == Mode.HOLDING
     assert abs(positions[-1] - at_stop) < 0.1e-6
+
+
+@pytest.mark.parametrize(
+    ("plant", "velocity_um_s"),
+    [
+        ("reference", 10.0),
+        ("reference", -50.0),
+        ("reference", 100.0),
+        ("PZT stroke x0.4", 10.0),
+        ("friction x2", -50.0),
+    ],
+)
+def test_a_slow_jog_runs_smoothly_at_its_speed_and_a_stop_holds_where_it_was(
+    plant: str, velocity_um_s: float
+) -> None:
+    """A jog at up to 100 um/s steps on the PZT: a straight line at its speed, and a stop holds
+    where the table was. (On the VCM alone a 10 um/s jog stick-slipped 9.7 um off its line and
+    a stop in a slip held 7 um from where the table had been.)"""
+    run = Lockstep(start_m=200e-6, seed=4, plant=bench_plants()[plant])
+    run.ticks(100)
+    v = velocity_um_s * 1e-6
+    positions = []
+    for k in range(800):
+        if k % 200 == 0:
+            run.command(cmd.JogVelocity(v))  # renewed, as the page does
+        run.ticks(1)
+        positions.append(run.servo.position_m)
+    t = np.arange(800) * 1e-3
+    speed, offset = np.polyfit(t[200:], positions[200:], 1)
+    off_line = np.max(np.abs(np.polyval([speed, offset], t[200:]) - positions[200:]))
+    assert speed == pytest.approx(v, rel=0.05)
+    assert off_line < 0.8e-6, f"{off_line * 1e6:.2f} um off a straight line"
+    at_stop = run.servo.position_m
+    run.command(cmd.Stop())
+    after = []
+    for _ in range(800):
+        run.ticks(1)
+        after.append(run.servo.position_m)
+    moved = np.max(np.abs(np.array(after) - at_stop))
+    assert moved < 0.8e-6, f"moved {moved * 1e6:.2f} um after the stop"
+    assert run.servo.mode == Mode.HOLDING
 
 
 @pytest.mark.parametrize("gap_at_ms", [60, 100, 150, 250])
