@@ -132,7 +132,56 @@ def _load_profile_model(path: str | None) -> Any:
         raise _UsageError(f"--profile: {exc}") from None
 
 
+def _commission_live(args: argparse.Namespace) -> int:
+    """Commission an axis of a running console (`--url`): the console runs the job; progress
+    is printed as each fit comes; Ctrl-C cancels it (drives to zero, the model before kept)."""
+    from backend.client import ConsoleClient, ConsoleError
+
+    for flag, value in (
+        ("--plant", args.plant),
+        ("--out", args.out),
+        ("--data-dir", args.data_dir),
+    ):
+        if value is not None:
+            raise _UsageError(
+                f"{flag} is for a simulated stage; with --url the console writes the profile "
+                "in its own data directory"
+            )
+    token = os.environ.get("PIEZO_CONSOLE_TOKEN") or None
+    client = ConsoleClient(args.url, token=token, client_id="piezo-console commission")
+    calls = client.axis(args.axis) if args.axis else client
+    try:
+        client.acquire()
+        job = calls.commission(wait=False)
+        shown = 0
+        while job["state"] == "running":
+            time.sleep(0.25)
+            job = calls.commission_status()
+            for step in job["steps"][shown:]:
+                values = ", ".join(
+                    f"{k} {m['value']:.4g} +/- {m['uncertainty']:.2g} {m['unit']}"
+                    for k, m in step["values"].items()
+                )
+                print(f"  {step['step']}: {values}", file=sys.stderr, flush=True)
+            shown = len(job["steps"])
+    except KeyboardInterrupt:
+        calls.commission_cancel()
+        print("piezo-console: commissioning cancelled", file=sys.stderr)
+        return 1
+    except ConsoleError as exc:
+        print(f"piezo-console: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        client.close()
+    _print_json_or_table(job, args.json, f"{job['state']}: {job['message']}")
+    return 0 if job["state"] == "done" else 1
+
+
 def _commission(args: argparse.Namespace) -> int:
+    if args.url is not None:
+        return _commission_live(args)
+    if args.axis is not None:
+        raise _UsageError("--axis names an axis of a running console: give --url too")
     from backend.control.commissioning import CommissioningError
     from backend.scenario.commission import commission_plant
 
@@ -849,13 +898,21 @@ def build_parser() -> argparse.ArgumentParser:
 
     com = sub.add_parser(
         "commission",
-        help="measure a stage and write its profile (a simulated stage, in simulated time)",
+        help="measure a stage and write its profile (a simulated stage in simulated time, or "
+        "an axis of a running console with --url)",
         description="Measure the stage (the VCM's identification on its bench, then rest, "
         "breakaway ramps, coil steps and PZT pulses on the stage, each fitted with its "
         "uncertainty), validate the measured model against the nominal one on random moves, "
         "and write the profile (TOML). Use it with `serve --profile FILE`, `profile = ` in "
-        "console.toml, or `scenario ... --profile FILE`.",
+        "console.toml, or `scenario ... --profile FILE`. With --url, an axis of a running "
+        "console is commissioned in place (its stage: simulated, emulator or board; the VCM's "
+        "bench identification is not made there): the console writes the profile in its data "
+        "directory and builds the axis's controller on it if validation finds it no worse.",
     )
+    com.add_argument(
+        "--url", help="a running console, e.g. http://127.0.0.1:8000 (token: PIEZO_CONSOLE_TOKEN)"
+    )
+    com.add_argument("--axis", help="with --url: the axis (default: the console's first)")
     com.add_argument("--plant", metavar="FILE", help="plant parameter file (TOML) to simulate")
     com.add_argument(
         "--out",

@@ -498,6 +498,33 @@ class _Calls:
         """Clear a fault or an e-stop; the stage comes back idle."""
         yield _Request("POST", self._at("/reset"))
 
+    # commissioning
+    @_Call
+    def commission(self, wait: bool = True, timeout_s: float = 180.0) -> Steps[dict[str, Any]]:
+        """Measure the axis's stage and tune its controller to it (see the console's README);
+        with wait, until it has ended: {"state": "done" | "failed" | "stopped", "message",
+        "steps": each fit, "profile": the file written, "model": "commissioned" or "nominal"}."""
+        job = yield _Request("POST", self._at("/commission"))
+        if not wait:
+            return job
+        deadline = time.monotonic() + timeout_s
+        while job["state"] == "running":
+            if time.monotonic() > deadline:
+                raise ConsoleError(f"commissioning still running after {timeout_s:g} s: {job}")
+            yield _Pause(0.25)
+            job = yield _Request("GET", self._at("/commission"))
+        return job
+
+    @_Call
+    def commission_status(self) -> Steps[dict[str, Any]]:
+        """The axis's last commissioning: progress, or its result."""
+        return (yield _Request("GET", self._at("/commission")))
+
+    @_Call
+    def commission_cancel(self) -> Steps[dict[str, Any]]:
+        """Stop commissioning: drives to zero, the table held, the model before kept."""
+        return (yield _Request("POST", self._at("/commission/cancel")))
+
     # the control lease
     @_Call
     def lease(self) -> Steps[dict[str, Any]]:

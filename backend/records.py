@@ -24,6 +24,7 @@ class Mode(enum.StrEnum):
     STOPPING = "stopping"
     FAULT = "fault"
     ESTOP = "estop"
+    COMMISSIONING = "commissioning"  # an experiment of commissioning drives the stage
 
     @property
     def code(self) -> int:
@@ -35,7 +36,13 @@ class Mode(enum.StrEnum):
 
     @property
     def moving(self) -> bool:
-        return self in (Mode.ROUGH, Mode.PRECISION, Mode.JOGGING, Mode.STOPPING)
+        return self in (
+            Mode.ROUGH,
+            Mode.PRECISION,
+            Mode.JOGGING,
+            Mode.STOPPING,
+            Mode.COMMISSIONING,
+        )
 
     @property
     def latched(self) -> bool:

@@ -25,6 +25,7 @@ from backend.api.limits import InputLimits
 from backend.api.routers import (
     audit,
     axes,
+    commission,
     config,
     health,
     jog,
@@ -160,6 +161,7 @@ def create_app(settings: Settings, service: ConsoleService) -> FastAPI:
         config.router,
         runs.router,
         sim.router,
+        commission.router,
     )
     console = (
         health.router,

@@ -262,3 +262,34 @@ class Scene(BaseModel):
 class TelemetryClients(BaseModel):
     messages_published: int
     clients: list[dict[str, Any]]
+
+
+class MeasuredValue(BaseModel):
+    value: float
+    uncertainty: float = Field(description="one standard error (or the spread), in `unit`")
+    unit: str
+
+
+class CommissionStep(BaseModel):
+    step: str = Field(description="rest, coil, sliding, breakaway, pulses forward, ...")
+    values: dict[str, MeasuredValue]
+
+
+class Commission(BaseModel):
+    """An axis's last commissioning: its progress while it runs, then its result."""
+
+    axis: str
+    state: Literal["none", "running", "done", "failed", "stopped"]
+    step: str | None = Field(None, description="the experiment under way (or last)")
+    message: str | None = Field(None, description="the result, or why it stopped or failed")
+    client: str | None = None
+    started: float | None = Field(None, description="when it started (Unix time, s)")
+    finished: float | None = Field(None, description="when it ended (Unix time, s)")
+    steps: list[CommissionStep] = Field(default_factory=list, description="each fit as it came")
+    profile: str | None = Field(None, description="the profile written (TOML)")
+    model: str | None = Field(
+        None,
+        description='done: "commissioned" (in use) or "nominal" (the model before kept); '
+        "none: what the axis's controller is built on",
+    )
+    validation: dict[str, float | int | bool] = Field(default_factory=dict)

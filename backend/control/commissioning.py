@@ -52,6 +52,9 @@ SLIDING_M_S = 2.5e-3  # past the Stribeck region (its 1 mm/s), where friction is
 PULSE_AMPLITUDES_V = (10.0, 20.0, 40.0, 80.0, 120.0)
 PULSE_REPEATS = 3
 PULSE_WIDTH_S = 2e-3
+MARGIN_M = 20e-6  # an experiment stops this far inside a soft limit
+BACK_M = 10e-6  # a table released springs back its presliding (a few um): not a runaway
+EXPERIMENTS = ("rest", "breakaway", "coil", "pulses")
 
 
 class CommissioningError(RuntimeError):
@@ -178,6 +181,33 @@ def pulses(
     for _ in range(20):
         yield (0.0, 0.0)
     return {"steps": steps, "direction": direction}
+
+
+def experiment(kind: str, model: NominalModel, dt_s: float, args: tuple[float, ...]) -> Experiment:
+    """One experiment by name, as the sequence asks a stage (in lockstep or a live loop) for it:
+    rest (), breakaway (direction, start_n), coil (volts), pulses (hold_v, direction)."""
+    if kind == "rest":
+        return rest()
+    if kind == "breakaway":
+        return breakaway(model, args[0], dt_s, args[1])
+    if kind == "coil":
+        return coil_steps(args[0])
+    if kind == "pulses":
+        return pulses(args[0], args[1])
+    raise ValueError(f"unknown experiment {kind!r}; one of {', '.join(EXPERIMENTS)}")
+
+
+def beyond(position_m: float, started_m: float, soft_min_m: float, soft_max_m: float) -> str | None:
+    """Why an experiment must stop at this reading, or None: past a soft limit, or within
+    MARGIN_M of one while going toward it (an experiment that starts near one moves away)."""
+    x, x0 = position_m, started_m
+    if not math.isfinite(x):
+        return "no reading"
+    near_low = x < soft_min_m + MARGIN_M and x < x0 - BACK_M
+    near_high = x > soft_max_m - MARGIN_M and x > x0 + BACK_M
+    if near_low or near_high or not soft_min_m <= x <= soft_max_m:
+        return f"the table reached {x * 1e6:.1f} um, at a soft limit"
+    return None
 
 
 # --- the fits --------------------------------------------------------------------------------

@@ -62,7 +62,7 @@ MSTA_MINUS_LS = 1 << 13
 # Moving on another client's command (the page, a script): DMOV 0 while in these. Not
 # "stopping": a stop ends a motion, and one of ours has ended (its put done) before the table
 # has braked; counting the brake as a motion would toggle DMOV a second time.
-_MOVING_MODES = {"rough", "precision", "jogging"}
+_MOVING_MODES = {"rough", "precision", "jogging", "commissioning"}
 _LATCHED_MODES = {"fault", "estop"}
 
 

@@ -28,6 +28,7 @@ from backend.runtime.shared import AxisShared, StateView
 from backend.runtime.worker import LoopSpec, Ready, StageSpec, StallReplay, Stats
 
 ANSWER_TIMEOUT_S = 2.0
+EXPERIMENT_TIMEOUT_S = 30.0  # the longest experiment of commissioning takes a few seconds
 MOVES_KEPT = 1000  # finished moves the registry remembers (the store keeps them all)
 RUNNING = ("queued", "moving")
 
@@ -49,6 +50,7 @@ class MoveRecord:
     start_seq: int = -1
     end_seq: int = -1
     start_stage_s: float = math.nan
+    end_stage_s: float = math.nan
     actuated_mono: float = math.nan
     released_mono: float = math.nan  # a coordinated move: the deadline of its first tick
     reason: str | None = None
@@ -125,6 +127,7 @@ class Axis:
         model_source: str = "nominal",
     ) -> None:
         self.name = name
+        self.model = model or NominalModel.reference()
         self.model_source = model_source
         self.stage_spec = stage
         self.config = config
@@ -132,7 +135,7 @@ class Axis:
         self.moves: MoveRegistry[MoveRecord] = MoveRegistry()
         self._on_move_finished = on_move_finished or (lambda _m: None)
         self._on_replay = on_replay or (lambda _axis, _replay: None)
-        self._answers: dict[int, tuple[threading.Event, list[cmd.Answer]]] = {}
+        self._answers: dict[int, tuple[threading.Event, list[Any]]] = {}
         self._ids = itertools.count(1)
         self._rt_priority = rt_priority
         self.shared = AxisShared.create(name)
@@ -208,17 +211,41 @@ class Axis:
             self.loop.spec = replace(self.loop.spec, config=config)
         return answer
 
-    def _ask(self, make: Callable[[int], cmd.Command]) -> cmd.Answer:
+    def use_model(self, model: NominalModel, source: str) -> cmd.Answer:
+        """The controller built on `model` from now on (refused unless at rest), and by a
+        loop started again after a kill."""
+        answer = self._ask(lambda cmd_id: cmd.UseModel(cmd_id, model))
+        if answer.ok:
+            self.model, self.model_source = model, source
+            self.loop.spec = replace(self.loop.spec, model=model)
+        return answer
+
+    def run_experiment(self, kind: str, args: tuple[float, ...]) -> cmd.ExperimentEnded:
+        """One experiment of commissioning, run by the loop tick by tick: its result, or why
+        it did not run or was stopped (the drives at zero either way)."""
+        ended: cmd.ExperimentEnded = self._ask(
+            lambda cmd_id: cmd.RunExperiment(cmd_id, kind, args), EXPERIMENT_TIMEOUT_S
+        )
+        return ended
+
+    def _ask(self, make: Callable[[int], cmd.Command], timeout_s: float = ANSWER_TIMEOUT_S) -> Any:
         cmd_id = next(self._ids)
         done = threading.Event()
-        box: list[cmd.Answer] = []
+        box: list[Any] = []
         self._answers[cmd_id] = (done, box)
         try:
             self.loop.send(make(cmd_id))
-            if not done.wait(ANSWER_TIMEOUT_S):
+            deadline = time.monotonic() + timeout_s
+            lost = self.lost
+            while not done.wait(0.05):
+                if self.lost is not None and self.lost != lost:  # the loop died meanwhile
+                    raise NoAnswer(f"axis {self.name}: the control loop was lost ({self.lost})")
+                if time.monotonic() > deadline:
+                    break
+            if not box:
                 raise NoAnswer(
                     f"axis {self.name}: the control loop did not answer within "
-                    f"{ANSWER_TIMEOUT_S:g} s" + (f" ({self.lost})" if self.lost else "")
+                    f"{timeout_s:g} s" + (f" ({self.lost})" if self.lost else "")
                 )
             return box[0]
         finally:
@@ -253,8 +280,9 @@ class Axis:
                 record.status = event.status
                 record.reason = event.reason
                 record.end_seq = event.end_seq
+                record.end_stage_s = event.stage_s
                 self._on_move_finished(record)
-        elif isinstance(event, cmd.Answer):
+        elif isinstance(event, cmd.Answer | cmd.ExperimentEnded):
             waiter = self._answers.get(event.cmd_id)
             if waiter is not None:
                 waiter[1].append(event)

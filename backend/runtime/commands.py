@@ -100,6 +100,24 @@ class Shutdown:
     pass
 
 
+@dataclass(frozen=True, slots=True)
+class RunExperiment:
+    """One experiment of commissioning (`backend.control.commissioning.experiment`), at rest
+    only; answered by ExperimentEnded."""
+
+    cmd_id: int
+    kind: str
+    args: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class UseModel:
+    """Build the controller on this model of the stage from now on (at rest only)."""
+
+    cmd_id: int
+    model: Any  # a NominalModel (commands know no controller types)
+
+
 Command = (
     Move
     | JogVelocity
@@ -111,6 +129,8 @@ Command = (
     | InjectFault
     | ClearFaults
     | Shutdown
+    | RunExperiment
+    | UseModel
 )
 
 
@@ -156,4 +176,15 @@ class Faulted:
     stage_s: float
 
 
-Event = MoveStarted | MoveEnded | Answer | Faulted
+@dataclass(frozen=True, slots=True)
+class ExperimentEnded:
+    """An experiment's measurements (`result`), or why it did not run or was stopped, with the
+    drives at zero."""
+
+    cmd_id: int
+    result: dict[str, Any] | None
+    stopped: str | None
+    stage_s: float
+
+
+Event = MoveStarted | MoveEnded | Answer | Faulted | ExperimentEnded

@@ -4,15 +4,17 @@ checked against the soft limits, the stage's faults and a stop request; the driv
 after each experiment and on any stop. Last, validation moves with the axis's servo compare the
 measured model with the nominal one.
 
-It runs in lockstep: over a simulated stage in simulated time (`backend.scenario.commission`:
-`piezo-console commission --plant` and `bench commission`).
+The sequence runs on a `Bench`: in lockstep over a simulated stage in simulated time
+(`backend.scenario.commission`: `piezo-console commission --plant` and `bench commission`), or on
+a live axis, whose control loop runs each experiment tick by tick on its own clock while the
+sequence and the fits run in the console's process (`backend.runtime.live_commission`).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -24,36 +26,50 @@ from backend.runtime import commands as cmd
 from backend.runtime.servo import Servo
 from backend.runtime.telemetry import TelemetryRing
 
-MARGIN_M = 20e-6  # an experiment stops this far inside a soft limit
 VALIDATION_WINDOW_S = 1.0  # a validation move not settled within it counts as not settled
-BACK_M = 10e-6  # a table released springs back its presliding (a few um): not a runaway
 
 
 class CommissioningStopped(cm.CommissioningError):
     """Stopped (by the operator, a fault, a soft limit) with the drives at zero."""
 
 
-class Commissioning:
-    """The sequence on one stage, in lockstep (the stage advanced one tick per step)."""
+class Bench(Protocol):
+    """Where the experiments run: `LockstepBench` over a stage in simulated time, or a live
+    axis's control loop (`backend.runtime.live_commission`). Either checks every tick against
+    the soft limits, the faults and a stop, zeroes the drives after each experiment, and
+    raises CommissioningStopped when it had to stop."""
+
+    @property
+    def position_m(self) -> float: ...
+
+    @property
+    def stage_time_s(self) -> float: ...
+
+    @property
+    def tick_s(self) -> float: ...
+
+    def run(self, name: str, kind: str, args: tuple[float, ...] = ()) -> dict[str, Any]: ...
+
+    def moves(self, model: NominalModel, targets_m: list[float], window_s: float) -> list[float]:
+        """Moves with the axis's servo on `model`: each one's time to "settled" (twice the
+        window for one that did not settle within it)."""
+        ...
+
+
+class LockstepBench:
+    """A stage advanced one tick per step, as fast as the machine allows."""
 
     def __init__(
         self,
         stage: Stage,
         config: cmd.ServoConfig,
-        model: NominalModel | None = None,
+        model: NominalModel,
         stop: Callable[[], str | None] | None = None,
-        progress: Callable[[str, dict[str, cm.Measured]], None] | None = None,
-        vcm: dict[str, cm.Measured] | None = None,
     ) -> None:
-        """`vcm`: the VCM's own identification (force and back-EMF constants, shaft mass,
-        damping), made on its bench (the paper's experiment); without it the nominal model's
-        force constant is taken."""
-        self.vcm = vcm or {}
         self.stage = stage
         self.config = config
-        self.model = model or NominalModel.reference()
+        self.model = model
         self.stop = stop or (lambda: None)
-        self.progress = progress
         self.ticks = 0
         self._started_m = math.nan
         self._plan = DrivePlan(stage.horizon_ticks)
@@ -62,8 +78,16 @@ class Commissioning:
         self.reading = stage.readings[max(n, 1) - 1]
 
     @property
+    def position_m(self) -> float:
+        return self.reading.position_m
+
+    @property
     def stage_time_s(self) -> float:
         return self.ticks * TICK_S
+
+    @property
+    def tick_s(self) -> float:
+        return self.stage.tick_s
 
     def _step(self, vcm_v: float, pulse_v: float) -> None:
         plan = self._plan
@@ -90,21 +114,15 @@ class Commissioning:
         why = self.stop()
         if not why and r.faults:
             why = f"stage fault: {StageFault(r.faults).describe()}"
-        if not why and not math.isfinite(r.position_m):
-            why = "no reading"
         cfg = self.config
-        x, x0 = r.position_m, self._started_m
-        # Within MARGIN_M of a soft limit only while coming back from it (an experiment that
-        # starts near one moves away from it), never past it.
-        near_low = x < cfg.soft_min_m + MARGIN_M and x < x0 - BACK_M
-        near_high = x > cfg.soft_max_m - MARGIN_M and x > x0 + BACK_M
-        if not why and (near_low or near_high or not cfg.soft_min_m <= x <= cfg.soft_max_m):
-            why = f"the table reached {x * 1e6:.1f} um, at a soft limit"
+        if not why:
+            why = cm.beyond(r.position_m, self._started_m, cfg.soft_min_m, cfg.soft_max_m)
         if why:
             self.stage.zero_drives()
             raise CommissioningStopped(f"commissioning stopped in {name}: {why}")
 
-    def run(self, name: str, experiment: cm.Experiment) -> dict[str, Any]:
+    def run(self, name: str, kind: str, args: tuple[float, ...] = ()) -> dict[str, Any]:
+        experiment = cm.experiment(kind, self.model, self.stage.tick_s, args)
         self._started_m = self.reading.position_m
         try:
             drive = next(experiment)
@@ -118,80 +136,7 @@ class Commissioning:
         finally:
             self.stage.zero_drives()
 
-    def centre(self, target_m: float, within_m: float = 60e-6) -> list[dict[str, Any]]:
-        """Breakaway shots toward target_m until the table is within `within_m` of it (at most
-        12): no controller needed, so a stage the nominal model drives badly gets there too. The
-        shots are measurements as well (the caller may fit them)."""
-        m = self.model
-        shots: list[dict[str, Any]] = []
-        for _ in range(12):
-            distance = target_m - self.reading.position_m
-            if abs(distance) <= within_m:
-                return shots
-            direction = 1.0 if distance > 0 else -1.0
-            shots.append(self.run("centring", cm.breakaway(m, direction, self.stage.tick_s)))
-        raise CommissioningStopped(
-            f"commissioning could not bring the table to {target_m * 1e6:.0f} um in 12 breakaway "
-            f"shots (it is at {self.reading.position_m * 1e6:.1f} um)"
-        )
-
-    def measure(self) -> dict[str, cm.Measured]:
-        m = self.model
-        dt = self.stage.tick_s
-        middle = 0.5 * (self.config.soft_min_m + self.config.soft_max_m)
-        out: dict[str, cm.Measured] = {}
-
-        def report(step: str, values: dict[str, cm.Measured]) -> None:
-            cm.check_fits(values)
-            out.update(values)
-            if self.progress:
-                self.progress(step, values)
-
-        slides = self.centre(middle)
-        rest = self.run("rest", cm.rest())
-        report("rest", cm.fit_rest(rest["trace"]))
-        offset = out["current_offset_a"].value
-        kv_m = self.vcm.get("force_constant_n_per_a")
-        kv = kv_m.value if kv_m is not None else m.force_constant_n_per_a
-        shots: list[dict[str, Any]] = []
-        for k, direction in enumerate((1.0, -1.0, 1.0, -1.0)):
-            start_n = 0.0
-            if k >= 2:  # a repeat starts at 60 % of the first shot's breakaway that way
-                start_n = 0.6 * kv * _broke_current(shots[k - 2], offset)
-            shots.append(self.run("breakaway", cm.breakaway(m, direction, dt, start_n)))
-        # The coil: steps of under half the static friction's current, the table held.
-        broke_current = min(_broke_current(s, offset) for s in shots)
-        volts = 0.4 * broke_current * m.resistance_ohm
-        coil = self.run("coil", cm.coil_steps(volts))
-        report("coil", cm.fit_coil(coil["trace"], offset, dt))
-        r_ohm = out["coil_resistance_ohm"].value
-        report("vcm", self.vcm)
-        damping_m = self.vcm.get("vcm_damping_ns_per_m")
-        damping = damping_m.value if damping_m is not None else m.damping_ns_per_m
-        report(
-            "sliding",
-            cm.fit_sliding([s["trace"] for s in [*slides, *shots]], offset, kv, damping, dt),
-        )
-        static: dict[str, list[cm.Measured]] = {}
-        for s in shots:
-            for key, value in cm.fit_breakaway(s, offset, kv).items():
-                static.setdefault(key, []).append(value)
-        report("breakaway", {k: _mean(v) for k, v in static.items()})
-        self.centre(middle)
-        hold = SWITCHING_TUNINGS["hybrid"].ifc.hold_thrust_fraction
-        resolution = out["sensor_resolution_m"].value or m.sensor_resolution_m
-        for direction, name in ((1.0, "forward"), (-1.0, "backward")):
-            friction = out[f"kinetic_friction_{name}_n"].value
-            volts = hold * friction * r_ohm / kv
-            result = self.run("pulses", cm.pulses(volts, direction))
-            report(f"pulses {name}", cm.fit_pulses(result, resolution))
-        return out
-
-    def moves(
-        self, model: NominalModel, targets_m: list[float], window_s: float = 1.0
-    ) -> list[float]:
-        """Moves with the axis's servo on `model`: each one's time to "settled" (twice the
-        window for one that did not settle within it)."""
+    def moves(self, model: NominalModel, targets_m: list[float], window_s: float) -> list[float]:
         ring = TelemetryRing(1 << 14)
         events: list[cmd.Event] = []
         servo = Servo(self.stage, self.config, model, ring, events.append)
@@ -220,6 +165,114 @@ class Commissioning:
             self.stage.zero_drives()
             raise CommissioningStopped(f"commissioning stopped in validation: {why}")
 
+
+class Commissioning:
+    """The sequence on one stage's bench: centring, the experiments and their fits, then the
+    validation moves."""
+
+    def __init__(
+        self,
+        bench: Bench,
+        config: cmd.ServoConfig,
+        model: NominalModel | None = None,
+        progress: Callable[[str, dict[str, cm.Measured]], None] | None = None,
+        vcm: dict[str, cm.Measured] | None = None,
+    ) -> None:
+        """`vcm`: the VCM's own identification (force and back-EMF constants, shaft mass,
+        damping), made on its bench (the paper's experiment); without it the nominal model's
+        force constant is taken."""
+        self.vcm = vcm or {}
+        self.bench = bench
+        self.config = config
+        self.model = model or NominalModel.reference()
+        self.progress = progress
+
+    @classmethod
+    def lockstep(
+        cls,
+        stage: Stage,
+        config: cmd.ServoConfig,
+        model: NominalModel | None = None,
+        stop: Callable[[], str | None] | None = None,
+        progress: Callable[[str, dict[str, cm.Measured]], None] | None = None,
+        vcm: dict[str, cm.Measured] | None = None,
+    ) -> Commissioning:
+        model = model or NominalModel.reference()
+        return cls(LockstepBench(stage, config, model, stop), config, model, progress, vcm)
+
+    @property
+    def stage_time_s(self) -> float:
+        return self.bench.stage_time_s
+
+    def centre(self, target_m: float, within_m: float = 60e-6) -> list[dict[str, Any]]:
+        """Breakaway shots toward target_m until the table is within `within_m` of it (at most
+        12): no controller needed, so a stage the nominal model drives badly gets there too. The
+        shots are measurements as well (the caller may fit them)."""
+        shots: list[dict[str, Any]] = []
+        for _ in range(12):
+            distance = target_m - self.bench.position_m
+            if abs(distance) <= within_m:
+                return shots
+            direction = 1.0 if distance > 0 else -1.0
+            shots.append(self.bench.run("centring", "breakaway", (direction, 0.0)))
+        raise CommissioningStopped(
+            f"commissioning could not bring the table to {target_m * 1e6:.0f} um in 12 breakaway "
+            f"shots (it is at {self.bench.position_m * 1e6:.1f} um)"
+        )
+
+    def measure(self) -> dict[str, cm.Measured]:
+        m = self.model
+        dt = self.bench.tick_s
+        middle = 0.5 * (self.config.soft_min_m + self.config.soft_max_m)
+        out: dict[str, cm.Measured] = {}
+
+        def report(step: str, values: dict[str, cm.Measured]) -> None:
+            cm.check_fits(values)
+            out.update(values)
+            if self.progress:
+                self.progress(step, values)
+
+        slides = self.centre(middle)
+        rest = self.bench.run("rest", "rest")
+        report("rest", cm.fit_rest(rest["trace"]))
+        offset = out["current_offset_a"].value
+        kv_m = self.vcm.get("force_constant_n_per_a")
+        kv = kv_m.value if kv_m is not None else m.force_constant_n_per_a
+        shots: list[dict[str, Any]] = []
+        for k, direction in enumerate((1.0, -1.0, 1.0, -1.0)):
+            start_n = 0.0
+            if k >= 2:  # a repeat starts at 60 % of the first shot's breakaway that way
+                start_n = 0.6 * kv * _broke_current(shots[k - 2], offset)
+            shots.append(self.bench.run("breakaway", "breakaway", (direction, start_n)))
+        # The coil: steps of under half the static friction's current, the table held.
+        broke_current = min(_broke_current(s, offset) for s in shots)
+        volts = 0.4 * broke_current * m.resistance_ohm
+        coil = self.bench.run("coil", "coil", (volts,))
+        report("coil", cm.fit_coil(coil["trace"], offset, dt))
+        r_ohm = out["coil_resistance_ohm"].value
+        if self.vcm:
+            report("vcm", self.vcm)
+        damping_m = self.vcm.get("vcm_damping_ns_per_m")
+        damping = damping_m.value if damping_m is not None else m.damping_ns_per_m
+        report(
+            "sliding",
+            cm.fit_sliding([s["trace"] for s in [*slides, *shots]], offset, kv, damping, dt),
+        )
+        static: dict[str, list[cm.Measured]] = {}
+        for s in shots:
+            for key, value in cm.fit_breakaway(s, offset, kv).items():
+                static.setdefault(key, []).append(value)
+        report("breakaway", {k: _mean(v) for k, v in static.items()})
+        self.centre(middle)
+        hold = SWITCHING_TUNINGS["hybrid"].ifc.hold_thrust_fraction
+        resolution = out["sensor_resolution_m"].value or m.sensor_resolution_m
+        for direction, name in ((1.0, "forward"), (-1.0, "backward")):
+            friction = out[f"kinetic_friction_{name}_n"].value
+            volts = hold * friction * r_ohm / kv
+            result = self.bench.run("pulses", "pulses", (volts, direction))
+            report(f"pulses {name}", cm.fit_pulses(result, resolution))
+        return out
+
     def validate(
         self, new: NominalModel, old: NominalModel, count: int = 12, seed: int = 7
     ) -> dict[str, Any]:
@@ -230,8 +283,8 @@ class Commissioning:
         lo, hi = cfg.soft_min_m + 40e-6, cfg.soft_max_m - 40e-6
         targets = [float(t) for t in rng.uniform(lo, hi, count)]
         window = VALIDATION_WINDOW_S
-        before = self.moves(old, targets, window)
-        after = self.moves(new, targets, window)
+        before = self.bench.moves(old, targets, window)
+        after = self.bench.moves(new, targets, window)
 
         def settled(times: list[float]) -> int:
             return sum(t <= window for t in times)

@@ -17,11 +17,13 @@ from typing import Any
 import numpy as np
 
 from backend.control.tunings import CONTROLLER_NAMES
+from backend.records import Mode
 from backend.runtime import audit
 from backend.runtime.audit import AuditLog
 from backend.runtime.axis import Axis, MoveGroup, MoveRecord, MoveRegistry, NoAnswer
 from backend.runtime.console_config import AxisSpec
 from backend.runtime.lease import Caller, ControlLease, Refused
+from backend.runtime.live_commission import CommissionJob
 from backend.runtime.loopproc import LoopStartError
 from backend.runtime.recorder import Recorder, Retention
 from backend.runtime.servo import um
@@ -85,6 +87,7 @@ class ConsoleService:
         self._group_ids = itertools.count(1)
         self.started_wall = time.time()
         self.ready: dict[str, Ready] = {}
+        self.commissioning: dict[str, CommissionJob] = {}  # the last job of each axis
 
     def start(self) -> None:
         started: list[Axis] = []
@@ -107,6 +110,10 @@ class ConsoleService:
 
     def close(self) -> None:
         """Drives to zero, the loops stopped, the recorder and the audit log closed."""
+        for job in self.commissioning.values():
+            if job.running:
+                job.cancel()
+                job.join(5.0)
         for axis in self.axes.values():
             axis.close()
         self.recorder.close()
@@ -283,6 +290,44 @@ class ConsoleService:
                 raise Refused(f"axis {axis.name}: {answer.reason}")
         self.audit.record(caller.name, "reset", "ok", axis=axis_name or "all")
         return {"status": str(results[self.first.name].mode if axis_name is None else answer.mode)}
+
+    def commission(self, caller: Caller, axis_name: str | None = None) -> dict[str, Any]:
+        """Start commissioning an axis at rest (a job; see `commission_view`)."""
+        axis = self.axis(axis_name)
+        self._check_state(axis, caller, "commission")
+        self.lease.check(caller, "commission")
+        job = self.commissioning.get(axis.name)
+        if job is not None and job.running:
+            raise Refused(f"axis {axis.name} is being commissioned already (since {job.step})")
+        mode = axis.state().mode
+        if mode not in (Mode.IDLE, Mode.HOLDING):
+            raise Refused(f"axis {axis.name} is {mode}: commissioning starts only at rest")
+        url = axis.stage_spec.url
+        stage = "the console's simulated stage" if url == "sim" else f"the stage at {url}"
+        job = CommissionJob(axis, self.data_dir, caller.name, f"axis {axis.name}, {stage}")
+        self.commissioning[axis.name] = job
+        job.start()
+        self.audit.record(caller.name, "commission", "accepted", axis=axis.name)
+        return job.view()
+
+    def commission_view(self, axis_name: str | None = None) -> dict[str, Any]:
+        axis = self.axis(axis_name)
+        job = self.commissioning.get(axis.name)
+        if job is None:
+            return {"axis": axis.name, "state": "none", "model": axis.model_source}
+        return job.view()
+
+    def commission_cancel(self, caller: Caller, axis_name: str | None = None) -> dict[str, Any]:
+        """Stop commissioning (any client, as Stop): the experiment under way ends with the
+        drives at zero, the table halts and holds, the model before stays."""
+        axis = self.axis(axis_name)
+        job = self.commissioning.get(axis.name)
+        if job is None or not job.running:
+            axis.stop()
+        else:
+            job.cancel()
+        self.audit.record(caller.name, "commission cancel", "accepted", axis=axis.name)
+        return self.commission_view(axis.name)
 
     def inject_fault(self, caller: Caller, fault: str, axis_name: str | None = None) -> None:
         self.axis(axis_name).inject(fault)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+from backend.control import commissioning as cm
 from backend.control.controller import Controller, make_controller
 from backend.control.model import NominalModel
 from backend.hardware.stage import PERSISTENT, DrivePlan, Stage, StageFault, StageReading
@@ -87,6 +88,13 @@ class Servo:
         self._drives_live = False
         self._catching_up = False
         self._batch = 0  # readings since the last fresh one
+        # Commissioning: the experiment driving the stage (mode COMMISSIONING), its command's
+        # id, where it started (the soft-limit check) and its drive for the next tick.
+        self._experiment: cm.Experiment | None = None
+        self._experiment_cmd = 0
+        self._experiment_from_m = math.nan
+        self._experiment_vcm_v = 0.0
+        self._experiment_pulse_v = 0.0
 
     # --- state for the snapshot --------------------------------------------------------------
     @property
@@ -122,6 +130,12 @@ class Servo:
     # --- commands ----------------------------------------------------------------------------
     def command(self, c: cmd.Command) -> None:
         mode = self.mode
+        if self._experiment is not None and isinstance(c, cmd.Stop | cmd.JogStop | cmd.Estop):
+            if not isinstance(c, cmd.Estop):
+                self._end_experiment(None, "stop")
+                self._stop("stop")  # halt and hold where a slide can come to rest
+                return
+            self._end_experiment(None, "e-stop")
         if isinstance(c, cmd.Estop):
             self._estop()
         elif isinstance(c, cmd.Stop | cmd.JogStop):
@@ -138,6 +152,15 @@ class Servo:
         elif mode.latched:
             if isinstance(c, cmd.Move):
                 self._refuse_move(c.move_id, f"refused: the stage is in {mode} ({self.fault})")
+        elif isinstance(c, cmd.RunExperiment):
+            self._start_experiment(c)
+        elif isinstance(c, cmd.UseModel):
+            self._use_model(c)
+        elif mode is Mode.COMMISSIONING:
+            if isinstance(c, cmd.Move):
+                self._refuse_move(
+                    c.move_id, "refused: commissioning drives the stage; stop it first"
+                )
         elif isinstance(c, cmd.Move):
             self._start_move(c)
         elif isinstance(c, cmd.JogVelocity):
@@ -161,6 +184,8 @@ class Servo:
         self.target_m = math.nan
 
     def _enter_fault(self, reason: str) -> None:
+        if self._experiment is not None:
+            self._end_experiment(None, reason)
         self._finish_move("failed", reason)
         self._end_jog()
         self._latch(Mode.FAULT, reason)
@@ -245,6 +270,76 @@ class Servo:
             if self.mode == Mode.HOLDING:
                 self.controller.set_target(self.target_m, self.position_m, self.current_a)
         self.config = new
+        self._emit(cmd.Answer(c.cmd_id, True, None, self.mode))
+
+    # --- commissioning ------------------------------------------------------------------------
+    def _at_rest(self) -> bool:
+        return self.mode in (Mode.IDLE, Mode.HOLDING) and not self._jogging
+
+    def _start_experiment(self, c: cmd.RunExperiment) -> None:
+        why = None
+        if not self._at_rest():
+            why = f"an experiment starts only at rest; the stage is {self.mode}"
+        elif not math.isfinite(self.position_m):
+            why = "no position reading"
+        if why is None:
+            try:
+                experiment = cm.experiment(c.kind, self.model, self.tick_s, c.args)
+                vcm_v, pulse_v = next(experiment)
+            except (ValueError, IndexError) as exc:
+                why = f"experiment {c.kind!r} {c.args}: {exc}"
+        if why is not None:
+            self._emit(cmd.ExperimentEnded(c.cmd_id, None, why, self.time_s))
+            return
+        self._experiment = experiment
+        self._experiment_cmd = c.cmd_id
+        self._experiment_from_m = self.position_m
+        self._experiment_vcm_v, self._experiment_pulse_v = vcm_v, pulse_v
+        self.target_m = math.nan
+        self.mode = Mode.COMMISSIONING
+        self._drives_live = True
+
+    def _experiment_tick(self, r: StageReading) -> None:
+        """Every reading goes to the experiment (a late host's too: the board played the
+        plan); the soft limits are checked on each."""
+        experiment = self._experiment
+        assert experiment is not None
+        cfg = self.config
+        why = cm.beyond(r.position_m, self._experiment_from_m, cfg.soft_min_m, cfg.soft_max_m)
+        if why is not None:
+            self._end_experiment(None, why)
+            return
+        try:
+            self._experiment_vcm_v, self._experiment_pulse_v = experiment.send(r)
+        except StopIteration as done:
+            self._end_experiment(done.value, None)
+        except cm.CommissioningError as exc:
+            self._end_experiment(None, str(exc))
+
+    def _end_experiment(self, result: dict[str, object] | None, stopped: str | None) -> None:
+        """Drives to zero; the result (or why it stopped) to the console."""
+        experiment, self._experiment = self._experiment, None
+        if experiment is not None and result is None:
+            experiment.close()
+        self.stage.zero_drives()
+        self._drives_live = False
+        self._experiment_vcm_v = self._experiment_pulse_v = 0.0
+        self.mode = Mode.IDLE
+        self.controller.reset(self.position_m)
+        self._emit(cmd.ExperimentEnded(self._experiment_cmd, result, stopped, self.time_s))
+
+    def _use_model(self, c: cmd.UseModel) -> None:
+        if not self._at_rest() and not self.mode.latched:
+            reason = f"the model can change only at rest; the stage is {self.mode}"
+            self._emit(cmd.Answer(c.cmd_id, False, reason, self.mode))
+            return
+        self._learned.update(self.controller.learned())
+        self.model = c.model
+        self.controller = make_controller(self.config.controller, self.model, self.tick_s)
+        self.controller.adopt(self._learned)
+        self.controller.reset(self.position_m)
+        if self.mode == Mode.HOLDING:
+            self.controller.set_target(self.target_m, self.position_m, self.current_a)
         self._emit(cmd.Answer(c.cmd_id, True, None, self.mode))
 
     def _refuse_move(self, move_id: str, reason: str) -> None:
@@ -377,7 +472,9 @@ class Servo:
         if problem is not None and active:
             self._enter_fault(problem)
         ctrl = self.controller
-        if self._drives_live:
+        if self._experiment is not None:
+            self._experiment_tick(r)
+        elif self._drives_live:
             if self.stage.pulses_dropped != self._dropped_seen:
                 self._dropped_seen = self.stage.pulses_dropped
                 ctrl.cancel_pulse()
@@ -419,6 +516,15 @@ class Servo:
         if not self._drives_live:
             plan.zero(count)
             self.stage.send(plan)
+            return
+        if self._experiment is not None:
+            # The experiment's drive for the next tick; blind, the board plays zeros after it.
+            plan.zero(count)
+            plan.vcm_v[0] = self._experiment_vcm_v
+            plan.pulse_amplitude_v = self._experiment_pulse_v
+            plan.pulse_width_s = cm.PULSE_WIDTH_S
+            self.stage.send(plan)
+            plan.pulse_amplitude_v = 0.0
             return
         ctrl = self.controller
         ctrl.predict(plan.vcm_v, count)

@@ -61,7 +61,7 @@ def commission_plant(
     vcm, bench_s = identify_vcm(params, seed)
     stage = SimulatedStage(params, seed=seed, initial_position_m=0.0)
     config = cmd.ServoConfig.for_sensor(params.sensor_min_m, params.sensor_max_m)
-    run = Commissioning(stage, config, progress=progress, vcm=vcm)
+    run = Commissioning.lockstep(stage, config, progress=progress, vcm=vcm)
     measured = run.measure()
     profile = StageProfile(
         created=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),

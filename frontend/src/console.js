@@ -22,6 +22,7 @@ const LATCHED = new Set(["fault", "estop"]);
 const $ = (id) => document.getElementById(id);
 // Text written only when it changes: the readouts are redrawn 25 times a second, and an
 // unchanged text costs the browser nothing this way.
+const UNIT_SUFFIX = /_(m|n|a|h|ohm|kg|v|n_per_m)$/;  // a measured value's key less its unit
 function setText(el, text) { if (el.textContent !== text) el.textContent = text; }
 const clientId = localStorage.getItem("piezo-client-id") ||
   `console-${Math.random().toString(16).slice(2, 8)}`;
@@ -147,6 +148,48 @@ class Axis {
     }
     card.addEventListener("focusin", () => select(this.name));
     card.addEventListener("pointerdown", () => select(this.name));
+    this.commissionTimer = null;
+    this.q("commission-button").onclick = () => this.commission();
+    this.q("commission-cancel").onclick = () =>
+      command("POST", this.path("/commission/cancel"), undefined, this.name).then((d) => d && this.showCommission(d));
+    this.pollCommission();  // one may be running already (started by a script or another page)
+  }
+
+  // Commissioning: started here, followed by polling its job until it ends.
+  async commission() {
+    const d = await command("POST", this.path("/commission"), undefined, this.name);
+    if (d) { this.showCommission(d); this.followCommission(); }
+  }
+  followCommission() {
+    if (this.commissionTimer) return;
+    this.commissionTimer = setInterval(() => this.pollCommission(), 300);
+  }
+  async pollCommission() {
+    let d;
+    try { d = await api("GET", this.path("/commission")); } catch (_) { return; }
+    this.showCommission(d);
+    if (d.state === "running") this.followCommission();
+    else if (this.commissionTimer) { clearInterval(this.commissionTimer); this.commissionTimer = null; }
+  }
+  showCommission(d) {
+    const panel = this.q("commission-panel");
+    if (panel.dataset.state !== d.state) panel.dataset.state = d.state;
+    const running = d.state === "running";
+    this.q("commission-cancel").hidden = !running;
+    this.q("commission-button").disabled = running;
+    const status = d.state === "none" ? "" : running ? `commissioning: ${d.step}…` : `${d.state}: ${micro(d.message || "")}`;
+    setText(this.q("commission-status"), status);
+    const list = this.q("commission-steps");
+    if (list.childElementCount !== d.steps.length) {
+      list.replaceChildren(...d.steps.map((s) => {
+        const li = document.createElement("li");
+        li.dataset.step = s.step;
+        const values = Object.entries(s.values).map(([k, m]) => `${k.replace(UNIT_SUFFIX, "").replaceAll("_", " ")} ${f.measured(m.value, m.uncertainty, m.unit)}`);
+        li.textContent = `${s.step}: ${values.join("; ")}`;
+        return li;
+      }));
+    }
+    if (!running && d.state === "done") this.info.model = d.model;
   }
 
   path(rest) { return `/axes/${encodeURIComponent(this.name)}${rest}`; }

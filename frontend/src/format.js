@@ -65,3 +65,17 @@ export function ticks(splits) {
   }
   return splits.map((v) => (v == null ? "" : fixed(v, d)));
 }
+
+// A measured value's unit as the page shows it, and the factor from the SI unit it comes in.
+const SHOWN = { H: ["mH", 1e3], "N/m": ["N/µm", 1e-6], "m/V^1.5": ["nm/V^1.5", 1e9], ohm: ["Ω", 1] };
+
+/** A measured value with its uncertainty, "3.701 ± 0.14 Ω": four significant digits, two of the
+ * uncertainty, lengths in nm or µm, inductance in mH, stiffness in N/µm. */
+export function measured(value, uncertainty, unit) {
+  if (value == null || !Number.isFinite(value)) return DASH;
+  let [shown, k] = SHOWN[unit] || [unit, 1];
+  if (unit === "m") [shown, k] = Math.abs(value) < 1e-6 ? ["nm", 1e9] : ["µm", 1e6];
+  const v = value * k, u = Math.abs((uncertainty ?? 0) * k);
+  const text = (x, p) => { const t = String(Number(x.toPrecision(p))); return Number(t) === 0 ? "0" : t; };
+  return `${text(v, 4)} ± ${u > 0 && Number.isFinite(u) ? text(u, 2) : "0"} ${shown}`;
+}

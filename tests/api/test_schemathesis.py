@@ -83,6 +83,7 @@ def test_schemathesis_finds_nothing(
             "rough",
             "precision",
             "stopping",
+            "commissioning",
             "fault",
             "estop",
         )

@@ -13,7 +13,7 @@ from backend.control.model import NominalModel
 from backend.control.stage_profile import ProfileError, load_profile, model_from_profile
 from backend.hardware.sim_stage import Plant, SimulatedStage
 from backend.runtime import commands as cmd
-from backend.runtime.commission import Commissioning, CommissioningStopped
+from backend.runtime.commission import Commissioning, CommissioningStopped, LockstepBench
 from backend.scenario.commission import commission_plant
 from backend.scenario.runner import random_targets, run_moves
 
@@ -100,7 +100,7 @@ def test_a_stop_mid_commissioning_leaves_the_drives_at_zero() -> None:
         ticks["n"] += 1
         return "operator pressed Stop" if ticks["n"] > 1500 else None  # in the breakaway ramps
 
-    run = Commissioning(stage, config, stop=stop)
+    run = Commissioning.lockstep(stage, config, stop=stop)
     with pytest.raises(CommissioningStopped, match="operator pressed Stop"):
         run.measure()
     assert stage.vcm_voltage_v == 0.0 and stage.pzt_voltage_v == 0.0
@@ -110,8 +110,8 @@ def test_a_jammed_guide_stops_commissioning_naming_the_experiment() -> None:
     jammed = REF.replace(coulomb_friction_n=40.0, static_friction_n=48.0)
     stage = SimulatedStage(jammed, seed=0, initial_position_m=240e-6)
     config = cmd.ServoConfig.for_sensor(REF.sensor_min_m, REF.sensor_max_m)
-    run = Commissioning(stage, config, NominalModel.reference())
-    run.run("rest", cm.rest())
+    bench = LockstepBench(stage, config, NominalModel.reference())
+    bench.run("rest", "rest")
     with pytest.raises(cm.CommissioningError, match="breakaway forward: the table did not move"):
-        run.run("breakaway", cm.breakaway(NominalModel.reference(), 1.0, stage.tick_s))
+        bench.run("breakaway", "breakaway", (1.0, 0.0))
     assert stage.vcm_voltage_v == 0.0
