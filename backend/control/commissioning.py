@@ -55,6 +55,11 @@ PULSE_WIDTH_S = 2e-3
 MARGIN_M = 20e-6  # an experiment stops this far inside a soft limit
 BACK_M = 10e-6  # a table released springs back its presliding (a few um): not a runaway
 EXPERIMENTS = ("rest", "breakaway", "coil", "pulses")
+# The room an experiment needs toward the soft limit it goes to: a breakaway's slide is 60-90
+# um (and a table sliding at the margin cannot be braked in 20 um: the coil's current lags by
+# L/R, 26 ms; one started 45 um from the limit ran to the sensor's end); 15 pulses of up to
+# 2 um.
+ROOM_M = {"breakaway": 150e-6, "pulses": 50e-6}
 
 
 class CommissioningError(RuntimeError):
@@ -195,6 +200,24 @@ def experiment(kind: str, model: NominalModel, dt_s: float, args: tuple[float, .
     if kind == "pulses":
         return pulses(args[0], args[1])
     raise ValueError(f"unknown experiment {kind!r}; one of {', '.join(EXPERIMENTS)}")
+
+
+def lacks_room(
+    kind: str, args: tuple[float, ...], position_m: float, soft_min_m: float, soft_max_m: float
+) -> str | None:
+    """Why this experiment may not start here (too near the soft limit it goes toward)."""
+    room = ROOM_M.get(kind)
+    if room is None or not args:
+        return None
+    direction = args[0] if kind == "breakaway" else args[1] if len(args) > 1 else 1.0
+    left = soft_max_m - position_m if direction > 0 else position_m - soft_min_m
+    if left < room:
+        way = "forward" if direction > 0 else "backward"
+        return (
+            f"{kind} {way} needs {room * 1e6:.0f} um of room toward the soft limit; "
+            f"{left * 1e6:.1f} um left"
+        )
+    return None
 
 
 def beyond(position_m: float, started_m: float, soft_min_m: float, soft_max_m: float) -> str | None:

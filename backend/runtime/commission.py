@@ -122,8 +122,13 @@ class LockstepBench:
             raise CommissioningStopped(f"commissioning stopped in {name}: {why}")
 
     def run(self, name: str, kind: str, args: tuple[float, ...] = ()) -> dict[str, Any]:
+        cfg = self.config
+        x = self.reading.position_m
+        why = cm.lacks_room(kind, args, x, cfg.soft_min_m, cfg.soft_max_m)
+        if why:
+            raise CommissioningStopped(f"commissioning stopped in {name}: {why}")
         experiment = cm.experiment(kind, self.model, self.stage.tick_s, args)
-        self._started_m = self.reading.position_m
+        self._started_m = x
         try:
             drive = next(experiment)
             while True:

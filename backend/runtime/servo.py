@@ -282,6 +282,9 @@ class Servo:
             why = f"an experiment starts only at rest; the stage is {self.mode}"
         elif not math.isfinite(self.position_m):
             why = "no position reading"
+        else:
+            cfg = self.config
+            why = cm.lacks_room(c.kind, c.args, self.position_m, cfg.soft_min_m, cfg.soft_max_m)
         if why is None:
             try:
                 experiment = cm.experiment(c.kind, self.model, self.tick_s, c.args)
@@ -307,7 +310,11 @@ class Servo:
         cfg = self.config
         why = cm.beyond(r.position_m, self._experiment_from_m, cfg.soft_min_m, cfg.soft_max_m)
         if why is not None:
+            # Braked, not let go: a table sliding at the margin coasted on past the soft limit
+            # (to the sensor's end) on friction alone.
             self._end_experiment(None, why)
+            if math.isfinite(r.position_m):
+                self._stop(why)
             return
         try:
             self._experiment_vcm_v, self._experiment_pulse_v = experiment.send(r)

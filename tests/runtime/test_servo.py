@@ -4,11 +4,13 @@ table through a late host on the plan it was sent."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
+from backend.control.model import NominalModel
 from backend.records import Mode
 from backend.runtime import commands as cmd
 from backend.scenario.commission import bench_plants
@@ -334,3 +336,79 @@ def test_what_the_controller_learned_survives_a_change_of_controller() -> None:
         assert run.configure(controller=controller).ok
     assert run.servo.controller.name == "hybrid"
     assert run.servo.controller.learned() == learned
+
+
+# --- commissioning's experiments in the loop ---------------------------------------------------
+def _experiment_ended(run: Lockstep, cmd_id: int) -> cmd.ExperimentEnded | None:
+    for e in run.events:
+        if isinstance(e, cmd.ExperimentEnded) and e.cmd_id == cmd_id:
+            return e
+    return None
+
+
+def test_an_experiment_is_refused_while_a_move_runs_and_the_move_goes_on() -> None:
+    run = Lockstep(start_m=100e-6)
+    move_id = run.move(400e-6)
+    run.ticks(20)
+    run.command(cmd.RunExperiment(1, "rest"))
+    ended = _experiment_ended(run, 1)
+    assert ended is not None and ended.result is None
+    assert ended.stopped == "an experiment starts only at rest; the stage is rough"
+    run.until(lambda _s: run.ended(move_id) is not None, 3.0, "the move ended")
+    move = run.ended(move_id)
+    assert move is not None and move.status == "settled"
+
+
+def test_an_experiment_without_room_to_slide_before_a_soft_limit_is_refused() -> None:
+    """A breakaway 45 um from the soft limit slid at the margin too fast to brake in 20 um and
+    ran to the sensor's end."""
+    run = Lockstep(start_m=420e-6, seed=3)
+    run.settle(440e-6)
+    run.command(cmd.RunExperiment(1, "breakaway", (1.0, 0.0)))
+    ended = _experiment_ended(run, 1)
+    assert ended is not None and ended.result is None
+    assert ended.stopped == (
+        "breakaway forward needs 150 um of room toward the soft limit; 45.0 um left"
+    )
+    assert run.servo.mode == Mode.HOLDING
+    # Away from the limit there is room: it runs, and the table stays inside.
+    run.command(cmd.RunExperiment(2, "breakaway", (-1.0, 0.0)))
+    assert run.servo.mode == Mode.COMMISSIONING
+    run.until(lambda _s: _experiment_ended(run, 2) is not None, 5.0, "the experiment ended")
+    ended = _experiment_ended(run, 2)
+    assert ended is not None and ended.stopped is None and ended.result is not None
+    assert ended.result["broke_at"] > 0 and run.servo.position_m < 440e-6
+
+
+def test_a_stop_mid_experiment_halts_and_holds_and_an_estop_zeroes_the_drives() -> None:
+    run = Lockstep(start_m=200e-6, seed=1)
+    run.settle(200e-6)
+    run.command(cmd.RunExperiment(1, "breakaway", (1.0, 0.0)))
+    run.until(lambda s: abs(s.position_m - 200e-6) > 3e-6, 3.0, "the table sliding")
+    run.command(cmd.Stop())
+    ended = _experiment_ended(run, 1)
+    assert ended is not None and ended.stopped == "stop" and ended.result is None
+    run.until(lambda s: s.mode == Mode.HOLDING, 3.0, "holding")
+    run.command(cmd.RunExperiment(2, "coil", (0.5,)))
+    run.ticks(50)
+    run.command(cmd.Estop())
+    ended = _experiment_ended(run, 2)
+    assert ended is not None and ended.stopped == "e-stop"
+    run.ticks(5)
+    assert run.servo.mode == Mode.ESTOP and run.stage.vcm_voltage_v == 0.0
+
+
+def test_a_finished_experiment_hands_back_its_readings_and_the_model_changes_only_at_rest() -> None:
+    run = Lockstep(start_m=200e-6)
+    run.settle(200e-6)
+    run.command(cmd.RunExperiment(1, "rest"))
+    answer = run.ask(lambda i: cmd.UseModel(i, NominalModel.reference()))
+    assert not answer.ok and "only at rest" in (answer.reason or "")
+    run.until(lambda _s: _experiment_ended(run, 1) is not None, 1.0, "rest ended")
+    ended = _experiment_ended(run, 1)
+    assert ended is not None and ended.stopped is None and ended.result is not None
+    assert len(ended.result["trace"].position_m) == 300
+    heavier = dataclasses.replace(NominalModel.reference(), total_mass_kg=1.2)
+    assert run.ask(lambda i: cmd.UseModel(i, heavier)).ok
+    assert run.servo.model.total_mass_kg == 1.2
+    assert run.settle(300e-6).status == "settled"
