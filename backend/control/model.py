@@ -34,6 +34,10 @@ class NominalModel:
     # measured it (None: the controller's tuning has its own starting figures).
     pzt_step_gain_m: float | None = None
     pzt_threshold_v: float | None = None
+    # The switching controller's parameters that commissioning chose for this stage, put over
+    # its tuning: ("rough.pole_rad_s", 95.0), ("ifc.hold_thrust_fraction", 0.8), ... (none: the
+    # tuning as it is).
+    gains: tuple[tuple[str, float], ...] = ()
 
     @classmethod
     def from_params(cls, p: Plant) -> NominalModel:

@@ -31,6 +31,7 @@ import tomli_w
 
 from backend.control.commissioning import Measured
 from backend.control.model import NominalModel
+from backend.control.switching import TUNABLE
 
 PROFILE_VERSION = 1
 PROFILE_KEYS = {
@@ -42,6 +43,7 @@ PROFILE_KEYS = {
     "model",
     "validation",
     "measured",
+    "gains",
 }
 MODEL_CHOICES = ("commissioned", "nominal")
 MEASURED_KEYS = {"value", "uncertainty", "unit"}
@@ -62,6 +64,8 @@ class StageProfile:
     # found it worse than the nominal model, which stays (rolled back).
     model: str = "commissioned"
     validation: dict[str, Any] = field(default_factory=dict)
+    # The controller's parameters chosen for this stage (backend.runtime.tune), by name.
+    gains: dict[str, float] = field(default_factory=dict)
     version: int = PROFILE_VERSION
 
     def to_toml(self) -> str:
@@ -73,6 +77,7 @@ class StageProfile:
             "stage_time_s": round(self.stage_time_s, 3),
             "model": self.model,
             "validation": self.validation,
+            "gains": self.gains,
             "measured": {
                 k: {"value": m.value, "uncertainty": m.uncertainty, "unit": m.unit}
                 for k, m in self.measured.items()
@@ -120,6 +125,14 @@ def load_profile(path: str | Path) -> StageProfile:
         measured[key] = Measured(
             float(value), float(entry.get("uncertainty", 0.0)), str(entry.get("unit", ""))
         )
+    gains = doc.get("gains", {})
+    if not isinstance(gains, dict):
+        raise ProfileError(f"profile {p}: gains must be a table")
+    for name, value in gains.items():
+        if name not in TUNABLE:
+            raise ProfileError(f"profile {p}: gains.{name}: not a tunable parameter")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0.0:
+            raise ProfileError(f"profile {p}: gains.{name} must be a number > 0, got {value!r}")
     try:
         return StageProfile(
             created=str(doc.get("created", "")),
@@ -129,6 +142,7 @@ def load_profile(path: str | Path) -> StageProfile:
             measured=measured,
             model=model,
             validation=dict(doc.get("validation", {})),
+            gains={k: float(v) for k, v in gains.items()},
         )
     except (TypeError, ValueError) as exc:
         raise ProfileError(f"profile {p}: {exc}") from None
@@ -178,4 +192,5 @@ def model_from_profile(profile: StageProfile, base: NominalModel | None = None) 
     changes = {name: sum(v) / len(v) for name, v in sums.items()}
     if changes.get("static_friction_n", math.inf) <= changes.get("coulomb_friction_n", 0.0):
         changes["static_friction_n"] = changes["coulomb_friction_n"] * 1.0001
-    return dataclasses.replace(model, **changes)
+    gains = tuple(sorted(profile.gains.items()))
+    return dataclasses.replace(model, **changes, gains=gains)

@@ -61,6 +61,35 @@ class SwitchingTuning:
     ifc: IfcTuning
 
 
+TUNABLE = {  # what commissioning may choose for a stage (see backend.runtime.tune)
+    "rough.pole_rad_s",
+    "rough.switching_gain_v",
+    "rough.boundary_layer",
+    "rough.max_speed_m_s",
+    "rough.max_accel_m_s2",
+    "rough.breakaway_margin",
+    "switch_error_m",
+    "ifc.hold_thrust_fraction",
+}
+
+
+def with_gains(tuning: SwitchingTuning, gains: tuple[tuple[str, float], ...]) -> SwitchingTuning:
+    """The tuning with these parameters put in; an unknown name is a ValueError naming it."""
+    rough: dict[str, Any] = {}
+    ifc: dict[str, Any] = {}
+    top: dict[str, Any] = {}
+    for name, value in gains:
+        if name not in TUNABLE:
+            raise ValueError(f"gain {name!r} is not tunable; one of {', '.join(sorted(TUNABLE))}")
+        part, _, field_name = name.rpartition(".")
+        {"rough": rough, "ifc": ifc, "": top}[part][field_name] = value
+    if ifc.get("hold_thrust_fraction", 0.0) > tuning.ifc.trim_limit_fraction:
+        ifc["trim_limit_fraction"] = ifc["hold_thrust_fraction"]
+    return replace(
+        tuning, rough=replace(tuning.rough, **rough), ifc=replace(tuning.ifc, **ifc), **top
+    )
+
+
 class SwitchingController:
     __slots__ = (
         "_current_a",
@@ -96,6 +125,8 @@ class SwitchingController:
             # A commissioned stage: the step model starts from what was measured on it.
             ifc = replace(tuning.ifc, step_gain_m=m.pzt_step_gain_m, threshold_v=m.pzt_threshold_v)
             tuning = replace(tuning, ifc=ifc)
+        if m.gains:
+            tuning = with_gains(tuning, m.gains)
         self._tune = tuning
         self._dt = dt_s
         self._observer = RigidObserver.kinematic(dt_s, tuning.observer_bandwidth_rad_s)

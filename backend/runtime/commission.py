@@ -12,6 +12,8 @@ sequence and the fits run in the console's process (`backend.runtime.live_commis
 
 from __future__ import annotations
 
+import dataclasses
+import datetime
 import math
 from collections.abc import Callable
 from typing import Any, Protocol
@@ -20,9 +22,11 @@ import numpy as np
 
 from backend.control import commissioning as cm
 from backend.control.model import NominalModel
+from backend.control.stage_profile import StageProfile, model_from_profile
 from backend.control.tunings import SWITCHING_TUNINGS
 from backend.hardware.stage import TICK_S, DrivePlan, Stage, StageFault
 from backend.runtime import commands as cmd
+from backend.runtime import tune
 from backend.runtime.servo import Servo
 from backend.runtime.telemetry import TelemetryRing
 
@@ -49,6 +53,10 @@ class Bench(Protocol):
     def tick_s(self) -> float: ...
 
     def run(self, name: str, kind: str, args: tuple[float, ...] = ()) -> dict[str, Any]: ...
+
+    def note(self, step: str) -> None:
+        """The sequence is at this step (one that drives nothing, as tuning)."""
+        ...
 
     def moves(self, model: NominalModel, targets_m: list[float], window_s: float) -> list[float]:
         """Moves with the axis's servo on `model`: each one's time to "settled" (twice the
@@ -140,6 +148,9 @@ class LockstepBench:
             return result
         finally:
             self.stage.zero_drives()
+
+    def note(self, step: str) -> None:
+        pass
 
     def moves(self, model: NominalModel, targets_m: list[float], window_s: float) -> list[float]:
         ring = TelemetryRing(1 << 14)
@@ -278,33 +289,83 @@ class Commissioning:
             report(f"pulses {name}", cm.fit_pulses(result, resolution))
         return out
 
+    def commission(self, stage: str, controller: str, old: NominalModel) -> StageProfile:
+        """The whole sequence: measure, tune the gains on a plant built from the measurements,
+        validate on the stage against `old` (the model the axis ran on). The profile says which
+        model the validation kept."""
+        measured = self.measure()
+        created = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+        profile = StageProfile(
+            created=created,
+            stage=stage,
+            controller=controller,
+            stage_time_s=0.0,
+            measured=measured,
+        )
+        measured_only = model_from_profile(profile, old)
+        candidates = [measured_only]
+        tuned_profile = profile
+        if controller in SWITCHING_TUNINGS:
+            noise = measured.get("sensor_noise_m")
+            plant = tune.plant_from_model(measured_only, noise.value if noise else None)
+            self.bench.note("tuning")
+            tuned = tune.tune(measured_only, plant)
+            if tuned["gains"]:
+                tuned_profile = dataclasses.replace(profile, gains=tuned["gains"])
+                candidates.insert(0, model_from_profile(tuned_profile, old))
+            if self.progress:
+                self.progress(
+                    "tuning",
+                    {
+                        name: cm.Measured(value, 0.0, tune.UNITS[name])
+                        for name, value in tuned["gains"].items()
+                    },
+                )
+        # The tuned model first; the measured one as it is if the stage finds the tuned worse
+        # (the tuning's plant has the reference's PZT mechanics: on a stack 5 times softer the
+        # tuned gains settled fewer moves).
+        chosen, validation = self.validate(candidates, old)
+        validation["gains_kept"] = chosen == 0 and tuned_profile is not profile
+        if chosen is not None and candidates[chosen] is not measured_only:
+            profile = tuned_profile
+        return dataclasses.replace(
+            profile,
+            stage_time_s=self.stage_time_s,
+            model="commissioned" if chosen is not None else "nominal",
+            validation=validation,
+        )
+
     def validate(
-        self, new: NominalModel, old: NominalModel, count: int = 12, seed: int = 7
-    ) -> dict[str, Any]:
-        """The same random moves with the model that ran before and the commissioned one; the
-        commissioned is kept only if it settles as many and its median is no higher."""
+        self, candidates: list[NominalModel], old: NominalModel, count: int = 12, seed: int = 7
+    ) -> tuple[int | None, dict[str, Any]]:
+        """The same random moves with the model that ran before, then with each candidate in
+        turn until one is better: as many settled and a lower median (a tie keeps what ran:
+        no change without a gain to show for it). Which one (None: none), and the figures."""
         cfg = self.config
         rng = np.random.default_rng(seed)
         lo, hi = cfg.soft_min_m + 40e-6, cfg.soft_max_m - 40e-6
         targets = [float(t) for t in rng.uniform(lo, hi, count)]
         window = VALIDATION_WINDOW_S
-        before = self.bench.moves(old, targets, window)
-        after = self.bench.moves(new, targets, window)
 
         def settled(times: list[float]) -> int:
             return sum(t <= window for t in times)
 
-        keep = settled(after) >= settled(before) and float(np.median(after)) <= float(
-            np.median(before)
-        )
-        return {
+        before = self.bench.moves(old, targets, window)
+        figures: dict[str, Any] = {
             "moves": count,
             "nominal_median_s": float(np.median(before)),
-            "commissioned_median_s": float(np.median(after)),
             "nominal_settled": settled(before),
-            "commissioned_settled": settled(after),
-            "kept": keep,
         }
+        for k, candidate in enumerate(candidates):
+            after = self.bench.moves(candidate, targets, window)
+            figures["commissioned_median_s"] = float(np.median(after))
+            figures["commissioned_settled"] = settled(after)
+            figures["candidates_tried"] = k + 1
+            if settled(after) >= settled(before) and np.median(after) < np.median(before):
+                figures["kept"] = True
+                return k, figures
+        figures["kept"] = False
+        return None, figures
 
 
 def _broke_current(shot: dict[str, Any], offset_a: float) -> float:

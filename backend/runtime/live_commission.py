@@ -12,7 +12,6 @@ leaves the model the axis ran on in force, and says why.
 
 from __future__ import annotations
 
-import dataclasses
 import datetime
 import threading
 import time
@@ -21,7 +20,7 @@ from typing import Any
 
 from backend.control import commissioning as cm
 from backend.control.model import NominalModel
-from backend.control.stage_profile import StageProfile, model_from_profile
+from backend.control.stage_profile import model_from_profile
 from backend.hardware.stage import TICK_S
 from backend.records import Mode
 from backend.runtime.axis import Axis, NoAnswer
@@ -52,6 +51,10 @@ class LiveBench:
     @property
     def tick_s(self) -> float:
         return TICK_S
+
+    def note(self, step: str) -> None:
+        self._check(step)
+        self.on_step(step)
 
     def _check(self, name: str) -> None:
         why = self.stop()
@@ -130,7 +133,7 @@ class CommissionJob:
         self.started_wall = time.time()
         self.finished_wall: float | None = None
         self._cancel = threading.Event()
-        self._halts = axis.halts
+        self._stops, self._estops = axis.shared.stop_rung, axis.shared.estop_rung
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name=f"commission {axis.name}")
         self._thread.daemon = True
@@ -153,8 +156,11 @@ class CommissionJob:
     def _why_stop(self) -> str | None:
         if self._cancel.is_set():
             return CANCELLED
-        if self.axis.halts != self._halts:
-            return "a stop or e-stop"
+        shared = self.axis.shared
+        if shared.estop_rung != self._estops:
+            return "e-stop"
+        if shared.stop_rung != self._stops:
+            return "stop"
         return None
 
     def _progress(self, step: str, values: dict[str, cm.Measured]) -> None:
@@ -178,29 +184,19 @@ class CommissionJob:
         sequence = Commissioning(bench, axis.config, old_model, progress=self._progress)
         state, message = "failed", None
         try:
-            measured = sequence.measure()
-            created = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
-            profile = StageProfile(
-                created=created,
-                stage=self.stage_name,
-                controller=axis.config.controller,
-                stage_time_s=0.0,
-                measured=measured,
-            )
+            profile = sequence.commission(self.stage_name, axis.config.controller, old_model)
+            validation = profile.validation
+            kept = profile.model == "commissioned"
             new_model = model_from_profile(profile, old_model)
-            self.step = "validation"
-            validation = sequence.validate(new_model, old_model)
-            kept = bool(validation["kept"])
-            profile = dataclasses.replace(
-                profile,
-                stage_time_s=bench.stage_time_s,
-                model="commissioned" if kept else "nominal",
-                validation=validation,
-            )
+            created = profile.created
             folder = self.data_dir / "profiles"
             folder.mkdir(parents=True, exist_ok=True)
             stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%d-%H%M%S")
             path = folder / f"{axis.name}-{stamp}.toml"
+            for n in range(2, 100):  # another in the same second is not overwritten
+                if not path.exists():
+                    break
+                path = folder / f"{axis.name}-{stamp}-{n}.toml"
             profile.save(path)
             if kept:
                 source = f"profile {path} (commissioned model, {created})"

@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -88,6 +89,7 @@ class ConsoleService:
         self.started_wall = time.time()
         self.ready: dict[str, Ready] = {}
         self.commissioning: dict[str, CommissionJob] = {}  # the last job of each axis
+        self._commission_lock = threading.Lock()
 
     def start(self) -> None:
         started: list[Axis] = []
@@ -157,6 +159,13 @@ class ConsoleService:
             )
 
     def _check_state(self, axis: Axis, caller: Caller, command: str) -> None:
+        job = self.commissioning.get(axis.name)
+        if job is not None and job.running and command != "commission":
+            self.audit.record(caller.name, command, "refused: commissioning", axis=axis.name)
+            raise Refused(
+                f"axis {axis.name} is being commissioned ({job.step}): wait for it, or cancel "
+                f"it (POST /api/v1/axes/{axis.name}/commission/cancel, or Stop)"
+            )
         state = axis.state()
         if state.mode.latched:
             reason = state.fault or state.mode
@@ -296,17 +305,21 @@ class ConsoleService:
         axis = self.axis(axis_name)
         self._check_state(axis, caller, "commission")
         self.lease.check(caller, "commission")
-        job = self.commissioning.get(axis.name)
-        if job is not None and job.running:
-            raise Refused(f"axis {axis.name} is being commissioned already (since {job.step})")
-        mode = axis.state().mode
-        if mode not in (Mode.IDLE, Mode.HOLDING):
-            raise Refused(f"axis {axis.name} is {mode}: commissioning starts only at rest")
-        url = axis.stage_spec.url
-        stage = "the console's simulated stage" if url == "sim" else f"the stage at {url}"
-        job = CommissionJob(axis, self.data_dir, caller.name, f"axis {axis.name}, {stage}")
-        self.commissioning[axis.name] = job
-        job.start()
+        with self._commission_lock:  # two requests at once: one job
+            job = self.commissioning.get(axis.name)
+            why = None
+            if job is not None and job.running:
+                why = f"axis {axis.name} is being commissioned already ({job.step})"
+            elif (mode := axis.state().mode) not in (Mode.IDLE, Mode.HOLDING):
+                why = f"axis {axis.name} is {mode}: commissioning starts only at rest"
+            if why is not None:
+                self.audit.record(caller.name, "commission", f"refused: {why}", axis=axis.name)
+                raise Refused(why)
+            url = axis.stage_spec.url
+            stage = "the console's simulated stage" if url == "sim" else f"the stage at {url}"
+            job = CommissionJob(axis, self.data_dir, caller.name, f"axis {axis.name}, {stage}")
+            self.commissioning[axis.name] = job
+            job.start()
         self.audit.record(caller.name, "commission", "accepted", axis=axis.name)
         return job.view()
 
@@ -361,6 +374,10 @@ class ConsoleService:
                 "controller", f"controller must be one of {', '.join(CONTROLLER_NAMES)}"
             )
         self.lease.check(caller, "config")
+        axis_changes = set(changes) - {"retention_max_mb", "retention_max_days"}
+        job = self.commissioning.get(axis.name)
+        if axis_changes and job is not None and job.running:
+            self._check_state(axis, caller, "config")  # refused: it measures under this config
         new = replace(cfg, soft_min_m=lo, soft_max_m=hi)
         if "tolerance_nm" in changes:
             new = replace(new, tolerance_m=changes["tolerance_nm"] * 1e-9)

@@ -5,7 +5,6 @@ paper's experiment, `backend.scenario.identify`), then the experiments on the wh
 from __future__ import annotations
 
 import dataclasses
-import datetime
 from collections.abc import Callable
 from typing import Any
 
@@ -62,21 +61,8 @@ def commission_plant(
     stage = SimulatedStage(params, seed=seed, initial_position_m=0.0)
     config = cmd.ServoConfig.for_sensor(params.sensor_min_m, params.sensor_max_m)
     run = Commissioning.lockstep(stage, config, progress=progress, vcm=vcm)
-    measured = run.measure()
-    profile = StageProfile(
-        created=datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        stage=stage_name,
-        controller=controller,
-        stage_time_s=0.0,
-        measured=measured,
-    )
-    validation = run.validate(model_from_profile(profile), NominalModel.reference())
-    return dataclasses.replace(
-        profile,
-        stage_time_s=run.stage_time_s + bench_s,
-        model="commissioned" if validation["kept"] else "nominal",
-        validation=validation,
-    )
+    profile = run.commission(stage_name, controller, NominalModel.reference())
+    return dataclasses.replace(profile, stage_time_s=run.stage_time_s + bench_s)
 
 
 def bench_plants() -> dict[str, Plant]:
