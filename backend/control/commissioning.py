@@ -52,6 +52,7 @@ SLIDING_M_S = 2.5e-3  # past the Stribeck region (its 1 mm/s), where friction is
 PULSE_AMPLITUDES_V = (10.0, 20.0, 40.0, 80.0, 120.0)
 PULSE_REPEATS = 3
 PULSE_WIDTH_S = 2e-3
+MAX_DRIVE_DELAY_TICKS = 4  # a board's drive may lag the reading it answers by this many ticks
 MARGIN_M = 20e-6  # an experiment stops this far inside a soft limit
 BACK_M = 10e-6  # a table released springs back its presliding (a few um): not a runaway
 EXPERIMENTS = ("rest", "breakaway", "coil", "pulses")
@@ -262,12 +263,23 @@ def fit_coil(trace: Trace, offset_a: float, dt_s: float) -> dict[str, Measured]:
             f"coil: the table slid ({float(np.max(speed)) * 1e3:.2f} mm/s) during the coil "
             "steps, under half the thrust it broke away at: the friction is not steady"
         )
-    a_mat = np.column_stack([i[:-1], v[:-1]])
-    coef, _res, rank, _ = np.linalg.lstsq(a_mat, i[1:], rcond=None)
+    # A board applies a drive a tick or two after the reading it was decided on (its plan's
+    # transport): the voltage is aligned with the current at the delay that fits best. Fitted
+    # at no delay, a board's coil read 5.4 ohm and 135 mH for 3.66 ohm and 94 mH.
+    best: tuple[float, int, np.ndarray, np.ndarray, np.ndarray] | None = None
+    for delay in range(MAX_DRIVE_DELAY_TICKS + 1):
+        a_mat = np.column_stack([i[delay:-1], v[: v.size - 1 - delay]])
+        y = i[delay + 1 :]
+        coef, _res, rank, _ = np.linalg.lstsq(a_mat, y, rcond=None)
+        resid = y - a_mat @ coef
+        if rank == 2 and (best is None or float(np.var(resid)) < best[0]):
+            best = (float(np.var(resid)), delay, a_mat, coef, resid)
+    if best is None:
+        raise CommissioningError("coil: no first-order response in the current")
+    _var, _delay, a_mat, coef, resid = best
     a, b = float(coef[0]), float(coef[1])
-    if rank < 2 or not (0.0 < a < 1.0) or b <= 0.0:
+    if not (0.0 < a < 1.0) or b <= 0.0:
         raise CommissioningError(f"coil: no first-order response in the current (a={a:.4g})")
-    resid = i[1:] - a_mat @ coef
     cov = np.linalg.inv(a_mat.T @ a_mat) * float(np.var(resid))
     r = (1.0 - a) / b
     ell = -r * dt_s / math.log(a)

@@ -408,6 +408,11 @@ class DeviceStage(Stage):
         self._state = state
         if self._pulse is not None and state.last_pulse_id >= self._pulse[0]:
             self._pulse = None
+        if self._pulse is None and state.last_pulse_id > self._pulse_id:
+            # A board that ran before this console (a console restarted, a link re-made) has
+            # fired pulses with ids ours would repeat: it takes only newer ones, so every
+            # pulse of the new console was ignored.
+            self._pulse_id = state.last_pulse_id
         if state.pulses_dropped != self._board_dropped:
             self.pulses_dropped += (state.pulses_dropped - self._board_dropped) & 0xFFFFFFFF
             self._board_dropped = state.pulses_dropped

@@ -30,6 +30,7 @@ RECOVER_S = 3.0  # and faults if the reading is not back in range this soon
 RECOVER_IN_RANGE_TICKS = 5  # readings in range before it halts
 IN_POSITION_SLACK = 1 + 1e-6  # "within 10 nm" whatever the float rounding
 REPLAN_M = 10e-6  # a rough move this far off its reference after a late host is planned again
+EXPERIMENT_HOLD_TICKS = 3  # a commissioning experiment's drive, held over a late plan
 _LATCHED = frozenset((Mode.FAULT, Mode.ESTOP))
 _CODE = {m: m.code for m in Mode}
 _OUT_OF_RANGE = int(StageFault.SENSOR_OUT_OF_RANGE)
@@ -149,13 +150,13 @@ class Servo:
             self.stage.inject(c.fault)
         elif isinstance(c, cmd.ClearFaults):
             self.stage.clear_faults()
-        elif mode.latched:
-            if isinstance(c, cmd.Move):
-                self._refuse_move(c.move_id, f"refused: the stage is in {mode} ({self.fault})")
-        elif isinstance(c, cmd.RunExperiment):
+        elif isinstance(c, cmd.RunExperiment):  # answered in every mode (refused unless at rest)
             self._start_experiment(c)
         elif isinstance(c, cmd.UseModel):
             self._use_model(c)
+        elif mode.latched:
+            if isinstance(c, cmd.Move):
+                self._refuse_move(c.move_id, f"refused: the stage is in {mode} ({self.fault})")
         elif mode is Mode.COMMISSIONING:
             if isinstance(c, cmd.Move):
                 self._refuse_move(
@@ -317,11 +318,16 @@ class Servo:
                 self._stop(why)
             return
         try:
-            self._experiment_vcm_v, self._experiment_pulse_v = experiment.send(r)
+            vcm_v, pulse_v = experiment.send(r)
         except StopIteration as done:
             self._end_experiment(done.value, None)
+            return
         except cm.CommissioningError as exc:
             self._end_experiment(None, str(exc))
+            return
+        self._experiment_vcm_v = vcm_v
+        if pulse_v > 0.0:  # kept until a plan carries it: readings come in batches from a board
+            self._experiment_pulse_v = pulse_v
 
     def _end_experiment(self, result: dict[str, object] | None, stopped: str | None) -> None:
         """Drives to zero; the result (or why it stopped) to the console."""
@@ -525,13 +531,16 @@ class Servo:
             self.stage.send(plan)
             return
         if self._experiment is not None:
-            # The experiment's drive for the next tick; blind, the board plays zeros after it.
+            # The experiment's drive for the next ticks the plan normally covers before the
+            # next one arrives (a board plays it a tick or two late); beyond, blind, zeros.
+            # With zeros from the second tick on, a board applied two thirds of the coil
+            # steps' voltage, and its coil read 5.4 ohm for 3.66.
             plan.zero(count)
-            plan.vcm_v[0] = self._experiment_vcm_v
+            plan.vcm_v[: min(EXPERIMENT_HOLD_TICKS, count)] = self._experiment_vcm_v
             plan.pulse_amplitude_v = self._experiment_pulse_v
             plan.pulse_width_s = cm.PULSE_WIDTH_S
             self.stage.send(plan)
-            plan.pulse_amplitude_v = 0.0
+            plan.pulse_amplitude_v = self._experiment_pulse_v = 0.0
             return
         ctrl = self.controller
         ctrl.predict(plan.vcm_v, count)

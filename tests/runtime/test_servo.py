@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 import pytest
 
+from backend.control import commissioning as cm
 from backend.control.model import NominalModel
 from backend.records import Mode
 from backend.runtime import commands as cmd
@@ -339,7 +341,7 @@ def test_what_the_controller_learned_survives_a_change_of_controller() -> None:
 
 
 # --- commissioning's experiments in the loop ---------------------------------------------------
-def _experiment_ended(run: Lockstep, cmd_id: int) -> cmd.ExperimentEnded | None:
+def _experiment_ended(run: Lockstep | BoardRun, cmd_id: int) -> cmd.ExperimentEnded | None:
     for e in run.events:
         if isinstance(e, cmd.ExperimentEnded) and e.cmd_id == cmd_id:
             return e
@@ -412,3 +414,33 @@ def test_a_finished_experiment_hands_back_its_readings_and_the_model_changes_onl
     assert run.ask(lambda i: cmd.UseModel(i, heavier)).ok
     assert run.servo.model.total_mass_kg == 1.2
     assert run.settle(300e-6).status == "settled"
+
+
+def _run_experiment(run: BoardRun | Lockstep, kind: str, args: tuple[float, ...]) -> dict[str, Any]:
+    run.ticks(5)
+    run.events.clear()
+    run.command(cmd.RunExperiment(7, kind, args))
+    run.until(lambda _s: _experiment_ended(run, 7) is not None, 5.0, f"{kind} ended")
+    ended = _experiment_ended(run, 7)
+    assert ended is not None and ended.stopped is None and ended.result is not None, ended
+    return ended.result
+
+
+def test_on_a_board_a_late_host_and_a_console_restarted_still_fire_and_measure_every_pulse() -> (
+    None
+):
+    """A board that ran before this console fired pulses with the ids a new console starts
+    from, and took none of the new ones; readings in batches (a late host) lost the pulses
+    decided on the older readings; and a plan of zeros after its first tick let the board play
+    a third of the coil steps at 0 V (the coil fitted 5.4 ohm for 3.66)."""
+    run = BoardRun(start_m=200e-6, seed=1, late=_host_late(every=3, length=1))  # type: ignore[arg-type]
+    run.board.last_pulse_id = 500  # pulses fired for a console before this one
+    run.ticks(300)
+    fired = run.board.pulses_fired
+    steps = _run_experiment(run, "pulses", (1.5, 1.0))["steps"]
+    assert run.board.pulses_fired - fired == 15
+    assert all(s > 300e-9 for s in steps[80.0] + steps[120.0]), steps
+    coil = _run_experiment(run, "coil", (0.5,))
+    fit = cm.fit_coil(coil["trace"], 0.0, 1e-3)
+    assert fit["coil_resistance_ohm"].value == pytest.approx(3.657, rel=0.05), fit
+    assert fit["coil_inductance_h"].value == pytest.approx(0.094, rel=0.08), fit
