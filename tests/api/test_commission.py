@@ -2,10 +2,11 @@
 (rest, coil, sliding, breakaway, PZT pulses), fits each quantity with its uncertainty, checks
 the measured model with validation moves and writes a profile. A user notices that a refused
 start changes nothing and says why; that while it runs the axis is in `commissioning` and an
-ordinary move is refused; that Cancel ends it at once on the model the axis ran on; and that a
-full run, on the simulated stage or on a board on its own clock over TCP, ends `done` with six
-fits (and the gains tuned on them), a profile that loads, and a stage that settles moves
-afterwards."""
+ordinary move, jog or configuration change is refused; that Cancel ends it at once on the
+model the axis ran on; and that a full run on a board on its own clock over TCP ends `done`
+with six fits as true as on the simulator (and the gains tuned on them), a profile that loads,
+and a stage that settles moves afterwards. (The full run on the simulated stage is the page's,
+in tests/browser/test_commission_page.py.)"""
 
 from __future__ import annotations
 
@@ -36,7 +37,7 @@ from tests.api.conftest import (
 pytestmark = pytest.mark.timeout(120)
 
 STEPS = ["rest", "coil", "sliding", "breakaway", "pulses forward", "pulses backward"]
-# About 30 s on the simulated stage and 35 s on the realtime emulator (the tuning included).
+# About 35 s on the realtime emulator (the tuning included).
 FULL_RUN_TIMEOUT_S = 90.0
 
 
@@ -111,7 +112,9 @@ def _assert_profile(server: Server, job: dict[str, Any], stage_words: str) -> No
     for key, m in measured.items():
         assert profile.measured[key].value == pytest.approx(m["value"]), key
         assert profile.measured[key].unit == m["unit"], key
-    assert profile.gains == pytest.approx({k: m["value"] for k, m in gains.items()})
+    # The gains the controller runs with: the tuning's, if validation kept the tuned model.
+    chosen = gains if job["validation"]["gains_kept"] else {}
+    assert profile.gains == pytest.approx({k: m["value"] for k, m in chosen.items()})
     assert job["model"] in ("commissioned", "nominal"), job
     assert profile.model == job["model"]
     assert job["validation"]["kept"] is (job["model"] == "commissioned"), job["validation"]
@@ -235,22 +238,6 @@ def test_while_commissioning_runs_a_move_is_refused_and_cancel_ends_it_at_once(
         move_and_settle(api, target_um=200.0)
 
 
-def test_a_full_commissioning_over_the_python_client_measures_the_stage_and_writes_its_profile(
-    start_server: Callable[..., Server], tmp_path: Path
-) -> None:
-    server = start_server(tmp_path, "--no-viser")
-    with ConsoleClient(server.base_url, client_id=CLIENT_ID) as console:
-        before = console.commission_status()
-        assert before["state"] == "none" and before["model"] == "nominal", before
-        job = console.commission(wait=True, timeout_s=FULL_RUN_TIMEOUT_S)
-        assert job["state"] == "done", job["message"]
-        assert job["client"] == CLIENT_ID and job["finished"] >= job["started"], job
-        _assert_profile(server, job, "the console's simulated stage")
-        _assert_runs_on(console, job)
-        assert console.state()["mode"] != "commissioning"
-        _assert_settles(console, 300.0)
-
-
 def test_commissioning_a_board_on_its_own_clock_over_tcp_ends_done(
     start_emulator: Callable[..., Emulator],
     start_server: Callable[..., Server],
@@ -261,9 +248,19 @@ def test_commissioning_a_board_on_its_own_clock_over_tcp_ends_done(
     server = start_server(tmp_path, "--stage", emulator.tcp_url, "--no-viser")
     with ConsoleClient(server.base_url, client_id=CLIENT_ID) as console:
         assert console.diagnostics()["board_realtime"] is True
+        before = console.commission_status()
+        assert before["state"] == "none" and before["model"] == "nominal", before
         job = console.commission(wait=True, timeout_s=FULL_RUN_TIMEOUT_S)
         assert job["state"] == "done", job["message"]
+        assert job["client"] == CLIENT_ID and job["finished"] >= job["started"], job
+        assert console.state()["mode"] != "commissioning"
         _assert_profile(server, job, f"the stage at {emulator.tcp_url}")
+        # Measured through the board's plans as on the simulator: the coil to 10 % (played
+        # late, its steps read 5.4 ohm for 3.66), and pulses that fired.
+        values = {k: v["value"] for step in job["steps"] for k, v in step["values"].items()}
+        assert abs(values["coil_resistance_ohm"] / 3.657 - 1.0) < 0.1, values
+        assert abs(values["coil_inductance_h"] / 0.094 - 1.0) < 0.1, values
+        assert values["pzt_step_gain_forward_m"] > 0.0 and values["pzt_step_gain_backward_m"] > 0.0
         _assert_runs_on(console, job)
         _assert_settles(console, 300.0)
         link = console.diagnostics()["link"]
