@@ -275,6 +275,16 @@ class CommissionStep(BaseModel):
     values: dict[str, MeasuredValue]
 
 
+class CommissionPlot(BaseModel):
+    experiment: str = Field(description="centring, rest, breakaway, coil, pulses")
+    x: list[float]
+    x_unit: str = Field(description='"s" (time from its start) or "V" (pulse amplitude)')
+    y: list[float]
+    y_unit: str = Field(description='"um" (the reading) or "nm" (each pulse\'s step)')
+    y2: list[float] = Field(description="the coil current against the same x (or none)")
+    y2_unit: str
+
+
 class Commission(BaseModel):
     """An axis's last commissioning: its progress while it runs, then its result."""
 
@@ -286,6 +296,7 @@ class Commission(BaseModel):
     started: float | None = Field(None, description="when it started (Unix time, s)")
     finished: float | None = Field(None, description="when it ended (Unix time, s)")
     steps: list[CommissionStep] = Field(default_factory=list, description="each fit as it came")
+    plot: CommissionPlot | None = Field(None, description="the last experiment's readings")
     profile: str | None = Field(None, description="the profile written (TOML)")
     model: str | None = Field(
         None,

@@ -31,6 +31,10 @@ from backend.runtime.servo import Servo
 from backend.runtime.telemetry import TelemetryRing
 
 VALIDATION_WINDOW_S = 1.0  # a validation move not settled within it counts as not settled
+# A new model must beat the one before by this much on the validation's 12 moves: their median
+# varies by 6 ms (one standard deviation, the nominal model on the reference plant) from one set
+# of targets to another, and a model 4.5 ms "better" on 12 moves was 4 ms worse on 50.
+VALIDATION_MARGIN_S = 0.005
 
 
 class CommissioningStopped(cm.CommissioningError):
@@ -339,8 +343,9 @@ class Commissioning:
         self, candidates: list[NominalModel], old: NominalModel, count: int = 12, seed: int = 7
     ) -> tuple[int | None, dict[str, Any]]:
         """The same random moves with the model that ran before, then with each candidate in
-        turn until one is better: as many settled and a lower median (a tie keeps what ran:
-        no change without a gain to show for it). Which one (None: none), and the figures."""
+        turn until one is better: as many settled and a median lower by VALIDATION_MARGIN_S (a
+        tie keeps what ran: no change without a gain to show for it). Which one (None: none),
+        and the figures."""
         cfg = self.config
         rng = np.random.default_rng(seed)
         lo, hi = cfg.soft_min_m + 40e-6, cfg.soft_max_m - 40e-6
@@ -361,7 +366,8 @@ class Commissioning:
             figures["commissioned_median_s"] = float(np.median(after))
             figures["commissioned_settled"] = settled(after)
             figures["candidates_tried"] = k + 1
-            if settled(after) >= settled(before) and np.median(after) < np.median(before):
+            faster = np.median(after) < np.median(before) - VALIDATION_MARGIN_S
+            if settled(after) >= settled(before) and faster:
                 figures["kept"] = True
                 return k, figures
         figures["kept"] = False

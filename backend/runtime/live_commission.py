@@ -34,10 +34,11 @@ CANCELLED = "cancelled"
 class LiveBench:
     """The experiments and validation moves on a live axis (see `commission.Bench`)."""
 
-    def __init__(self, axis: Axis, stop: Any, on_step: Any = None) -> None:
+    def __init__(self, axis: Axis, stop: Any, on_step: Any = None, on_plot: Any = None) -> None:
         self.axis = axis
         self.stop = stop  # () -> why to stop, or None
         self.on_step = on_step or (lambda _name: None)
+        self.on_plot = on_plot or (lambda _plot: None)
         self.stage_s = 0.0
 
     @property
@@ -74,6 +75,7 @@ class LiveBench:
             why = "cancelled" if self.stop() == CANCELLED else ended.stopped
             raise CommissioningStopped(f"commissioning stopped in {name}: {why}")
         self._check(name)
+        self.on_plot(_plot(name, ended.result))
         return ended.result
 
     def moves(self, model: NominalModel, targets_m: list[float], window_s: float) -> list[float]:
@@ -115,6 +117,41 @@ class LiveBench:
             time.sleep(0.02)
 
 
+PLOT_POINTS = 200  # an experiment's plot on the page: at most this many points
+
+
+def _plot(name: str, result: dict[str, Any]) -> dict[str, Any] | None:
+    """What the page draws of an experiment: the reading and the coil current against time
+    (decimated), or the pulses' steps against their amplitude."""
+    trace = result.get("trace")
+    if isinstance(trace, cm.Trace) and trace.position_m:
+        n = len(trace.position_m)
+        every = max(1, -(-n // PLOT_POINTS))
+        idx = range(0, n, every)
+        return {
+            "experiment": name,
+            "x": [round(k * TICK_S, 4) for k in idx],
+            "x_unit": "s",
+            "y": [round(trace.position_m[k] * 1e6, 4) for k in idx],
+            "y_unit": "um",
+            "y2": [round(trace.current_a[k], 4) for k in idx],
+            "y2_unit": "A",
+        }
+    steps = result.get("steps")
+    if isinstance(steps, dict):
+        pairs = [(a, s) for a, ss in steps.items() for s in ss]
+        return {
+            "experiment": name,
+            "x": [float(a) for a, _ in pairs],
+            "x_unit": "V",
+            "y": [round(s * 1e9, 2) for _, s in pairs],
+            "y_unit": "nm",
+            "y2": [],
+            "y2_unit": "",
+        }
+    return None
+
+
 class CommissionJob:
     """One commissioning of one axis, in its own thread; `view()` is its progress and result."""
 
@@ -127,6 +164,7 @@ class CommissionJob:
         self.step = "starting"
         self.message: str | None = None
         self.steps: list[dict[str, Any]] = []
+        self.plot: dict[str, Any] | None = None  # the last experiment's, for the page
         self.profile_path: str | None = None
         self.model: str | None = None
         self.validation: dict[str, Any] = {}
@@ -177,10 +215,14 @@ class CommissionJob:
     def _on_step(self, name: str) -> None:
         self.step = name
 
+    def _on_plot(self, plot: dict[str, Any] | None) -> None:
+        if plot is not None:
+            self.plot = plot
+
     def _run(self) -> None:
         axis = self.axis
         old_model, old_source = axis.model, axis.model_source
-        bench = LiveBench(axis, self._why_stop, self._on_step)
+        bench = LiveBench(axis, self._why_stop, self._on_step, self._on_plot)
         sequence = Commissioning(bench, axis.config, old_model, progress=self._progress)
         state, message = "failed", None
         try:
@@ -250,6 +292,7 @@ class CommissionJob:
             "started": self.started_wall,
             "finished": self.finished_wall,
             "steps": steps,
+            "plot": self.plot,
             "profile": self.profile_path,
             "model": self.model,
             "validation": self.validation,

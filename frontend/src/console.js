@@ -22,7 +22,7 @@ const LATCHED = new Set(["fault", "estop"]);
 const $ = (id) => document.getElementById(id);
 // Text written only when it changes: the readouts are redrawn 25 times a second, and an
 // unchanged text costs the browser nothing this way.
-const UNIT_SUFFIX = /_(m|n|a|h|ohm|kg|v|n_per_m)$/;  // a measured value's key less its unit
+const UNIT_SUFFIX = /_(m|n|a|h|ohm|kg|v|n_per_m|m_s|m_s2|rad_s)$/;  // a measured value's key less its unit
 function setText(el, text) { if (el.textContent !== text) el.textContent = text; }
 const clientId = localStorage.getItem("piezo-client-id") ||
   `console-${Math.random().toString(16).slice(2, 8)}`;
@@ -190,6 +190,40 @@ class Axis {
       }));
     }
     if (!running && d.state === "done") this.info.model = d.model;
+    this.showCommissionPlot(d.plot);
+  }
+  /** The last experiment: the reading (and the coil current, dashed) against time, or each
+   * pulse's step against its amplitude; each on its own scale, the ranges in the caption. */
+  showCommissionPlot(p) {
+    const svg = this.q("commission-plot"), figure = svg.parentElement;
+    const key = p ? `${p.experiment}:${p.x.length}:${p.y[0]}` : "";
+    if (svg.dataset.key === key) return;
+    svg.dataset.key = key;
+    figure.hidden = !p;
+    if (!p) return;
+    const W = 300, H = 90, NS = "http://www.w3.org/2000/svg";
+    const span = (v) => { const lo = Math.min(...v), hi = Math.max(...v); return [lo, hi > lo ? hi : lo + 1]; };
+    const [x0, x1] = span(p.x);
+    const line = (ys, cls, dots) => {
+      const [y0, y1] = span(ys);
+      const pts = ys.map((y, i) => [((p.x[i] - x0) / (x1 - x0)) * W, H - 4 - ((y - y0) / (y1 - y0)) * (H - 8)]);
+      if (dots) {
+        return pts.map(([x, y]) => { const c = document.createElementNS(NS, "circle"); c.setAttribute("cx", x); c.setAttribute("cy", y); c.setAttribute("r", 2.5); c.setAttribute("class", cls); return c; });
+      }
+      const l = document.createElementNS(NS, "polyline");
+      l.setAttribute("points", pts.map(([x, y]) => `${x.toFixed(1)},${y.toFixed(1)}`).join(" "));
+      l.setAttribute("class", cls);
+      return [l];
+    };
+    const pulses = p.x_unit === "V";
+    const shapes = [...line(p.y, "y", pulses), ...(p.y2.length ? line(p.y2, "y2", false) : [])];
+    svg.replaceChildren(...shapes);
+    const range = (v, d, unit) => { const [lo, hi] = span(v); return `${f.fixed(lo, d)} to ${f.fixed(hi, d)} ${unit}`; };
+    const caption = pulses
+      ? `${p.experiment}: step ${range(p.y, 0, "nm")} at ${range(p.x, 0, "V")}`
+      : `${p.experiment}, ${f.fixed(x1 - x0, 2)} s: reading ${range(p.y, 3, "µm")}` +
+        (p.y2.length ? `; coil current (dashed) ${range(p.y2, 3, "A")}` : "");
+    setText(this.q("commission-plot-caption"), caption);
   }
 
   path(rest) { return `/axes/${encodeURIComponent(this.name)}${rest}`; }

@@ -70,12 +70,15 @@ export function ticks(splits) {
 const SHOWN = { H: ["mH", 1e3], "N/m": ["N/µm", 1e-6], "m/V^1.5": ["nm/V^1.5", 1e9], ohm: ["Ω", 1] };
 
 /** A measured value with its uncertainty, "3.701 ± 0.14 Ω": four significant digits, two of the
- * uncertainty, lengths in nm or µm, inductance in mH, stiffness in N/µm. */
+ * uncertainty (none shown when it is 0: a value known exactly, or a chosen gain), lengths in nm
+ * or µm, inductance in mH, stiffness in N/µm. */
 export function measured(value, uncertainty, unit) {
   if (value == null || !Number.isFinite(value)) return DASH;
   let [shown, k] = SHOWN[unit] || [unit, 1];
   if (unit === "m") [shown, k] = Math.abs(value) < 1e-6 ? ["nm", 1e9] : ["µm", 1e6];
   const v = value * k, u = Math.abs((uncertainty ?? 0) * k);
   const text = (x, p) => { const t = String(Number(x.toPrecision(p))); return Number(t) === 0 ? "0" : t; };
-  return `${text(v, 4)} ± ${u > 0 && Number.isFinite(u) ? text(u, 2) : "0"} ${shown}`;
+  const shownUnit = shown ? ` ${shown}` : "";
+  if (!(u > 0) || !Number.isFinite(u)) return `${text(v, 4)}${shownUnit}`;  // exact, or a choice
+  return `${text(v, 4)} ± ${text(u, 2)}${shownUnit}`;
 }

@@ -48,7 +48,9 @@ test("measured values read in the unit that suits them, with their uncertainty",
   assert.equal(f.measured(3.7007214366147108, 0.13819268530523138, "ohm"), "3.701 ± 0.14 Ω");
   assert.equal(f.measured(0.09374365294238357, 0.0044, "H"), "93.74 ± 4.4 mH");
   assert.equal(f.measured(3.2112248738664895e-9, 1.31e-10, "m"), "3.211 ± 0.13 nm");
-  assert.equal(f.measured(9.999999999994822e-9, 0, "m"), "10 ± 0 nm");
+  assert.equal(f.measured(9.999999999994822e-9, 0, "m"), "10 nm");
+  assert.equal(f.measured(0.35, 0, "m/s^2"), "0.35 m/s^2");
+  assert.equal(f.measured(0.45, 0, ""), "0.45");
   assert.equal(f.measured(1.52e6, 4.1e4, "N/m"), "1.52 ± 0.041 N/µm");
   assert.equal(f.measured(1.2e-9, 3e-11, "m/V^1.5"), "1.2 ± 0.03 nm/V^1.5");
   assert.equal(f.measured(-0.00001, 0.01, "A"), "-0.00001 ± 0.01 A");

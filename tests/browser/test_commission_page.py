@@ -34,10 +34,18 @@ def test_commission_from_the_page_measures_the_stage_and_builds_its_controller_o
     expect(steps.locator("li[data-step=rest]")).to_contain_text("sensor noise", timeout=15_000)
     expect(steps.locator("li[data-step=rest]")).to_contain_text(" nm")
     expect(steps.locator("li[data-step=coil]")).to_contain_text("Ω", timeout=15_000)
+    # Each experiment's readings, drawn as it ends: the reading and the coil current.
+    caption = console.testid("commission-plot-caption")
+    expect(caption).to_contain_text("coil current (dashed)")
+    expect(console.testid("commission-plot").locator("polyline")).to_have_count(2)
     console.screenshot("commissioning")
     expect(panel).to_have_attribute("data-state", "done", timeout=COMMISSION_TIMEOUT_MS)
     for step in ("sliding", "breakaway", "pulses forward", "pulses backward"):
         expect(steps.locator(f'li[data-step="{step}"]')).to_contain_text("±")
+    expect(steps.locator('li[data-step="tuning"]')).to_be_attached()
+    # The last experiment before validation: the pulses, each step against its amplitude.
+    expect(caption).to_contain_text("pulses: step")
+    assert console.testid("commission-plot").locator("circle").count() == 15
     status = console.text("commission-status")
     assert "s of stage time" in status and "profile" in status, status
     expect(console.testid("commission-cancel")).to_be_hidden()
