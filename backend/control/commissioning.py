@@ -13,10 +13,13 @@ The sequence, from the middle of the soft range, at most about 20 s of stage tim
    direction (from the measured current), presliding stiffness (force over the elastic
    displacement before it); after breakaway the thrust is held, then released, so the table
    slides and brakes: the windows of that slide give the kinetic friction per direction and the
-   moving mass (force balance, the acceleration from second differences of the readings), and
-   the back-EMF constant (the coil's equation, integrated over each window);
+   moving mass (force balance, the acceleration from second differences of the readings). The
+   force balance has the force constant in it (K_v I = M a + F): it comes from the VCM's own
+   identification on its bench, else the nominal one; a force constant off by some percent
+   scales mass and friction alike, and the currents the controller then commands stay right;
 3. **coil**: voltage steps with the table held by friction (below half its static friction):
-   resistance and inductance from the current's response (I[k+1] = a I[k] + b V[k]);
+   resistance and inductance from the current's response (I[k+1] = a I[k] + b V[k - d], at the
+   drive's delay d that fits best: a board plays a plan a tick or two late);
 4. **pulses**: PZT pulses of rising amplitude under the precision law's hold thrust, each way:
    the step per pulse, fitted as step = k (V - V0)^1.5 (the IFC's model), its dead zone V0 and
    spread.
