@@ -259,6 +259,9 @@ class SwitchingController:
         flickers the other way in a stick-slip nor the observer's lag in a slip may pull it
         back."""
         if self.mode != ROUGH:
+            if self._jogging:  # stepping: a step's reading can run ahead of where it rests
+                d = self._ifc.direction
+                return self._furthest_m if d * (self._furthest_m - position_m) > 0.0 else position_m
             return position_m
         d = self._rough.direction
         v = max(d * self._observer.velocity, 0.0)
@@ -371,6 +374,8 @@ class SwitchingController:
             self.vcm_voltage_v = ifc.vcm_voltage_v
             self.pulse_amplitude_v = ifc.pulse_amplitude_v
             if self._jogging:  # stepping
+                if ifc.direction * (position_m - self._furthest_m) > 0.0:
+                    self._furthest_m = position_m
                 self.target_m = ifc.jog_reference_m
                 return
             # Once in position, fine trims within the tolerance keep it holding: precision is
