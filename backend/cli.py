@@ -250,7 +250,20 @@ def _bench_commission(args: argparse.Namespace) -> int:
     def say(what: str) -> None:
         print(f"  ... {what}", file=sys.stderr, flush=True)
 
-    result = run_bench(args.count, args.seed, progress=say)
+    try:
+        result = run_bench(args.count, args.seed, progress=say, only=args.plant or None)
+    except ValueError as exc:
+        raise _UsageError(f"--plant: {exc}") from None
+    _print_json_or_table(result, args.json, format_table(result))
+    return 0
+
+
+def _bench_jog(args: argparse.Namespace) -> int:
+    from backend.scenario.jog import format_table, run_bench
+
+    if not 1 <= args.seeds <= 100:
+        raise _UsageError(f"--seeds must be 1..100, got {args.seeds}")
+    result = run_bench(args.seeds)
     _print_json_or_table(result, args.json, format_table(result))
     return 0
 
@@ -739,12 +752,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b_ctl.set_defaults(run=_bench_control)
 
+    b_jog = bench_sub.add_parser(
+        "jog", help="continuous jogs: how straight at their speed, how far after a Stop"
+    )
+    b_jog.add_argument("--json", action="store_true", help="print one JSON object")
+    b_jog.add_argument("--seeds", type=int, default=8, help="noise seeds per speed (default 8)")
+    b_jog.set_defaults(run=_bench_jog)
+
     b_com = bench_sub.add_parser(
         "commission", help="commissioning on plants unlike the reference, before and after"
     )
     b_com.add_argument("--json", action="store_true", help="print one JSON object")
     b_com.add_argument("--count", type=int, default=50, help="random moves per plant (50)")
     b_com.add_argument("--seed", type=int, default=1, help="the moves' seed (default 1)")
+    b_com.add_argument(
+        "--plant",
+        action="append",
+        metavar="NAME",
+        help="only this plant of the bench (repeatable; default: all nine)",
+    )
     b_com.set_defaults(run=_bench_commission)
 
     b_srv = bench_sub.add_parser("server", help="the console under many WebSocket clients")

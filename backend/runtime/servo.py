@@ -6,7 +6,9 @@ checks, the controller, the move's progress and the jog's deadman; then, on the 
 of an exchange (`fresh`), it sends the stage its plan (the next command and the predicted ones
 after it) and it writes one telemetry sample per reading. `command(c)` acts on one command
 between ticks. Time is the stage's own, carried by the readings: nothing here reads a clock,
-sleeps, logs, takes a lock or builds a container per tick.
+sleeps, logs, takes a lock or builds a container per tick. (Only in mode `commissioning`, where
+an experiment of commissioning drives the stage instead of the controller, does a tick append
+its reading to the experiment's record; the fits run in the console's process, not here.)
 """
 
 from __future__ import annotations

@@ -97,14 +97,23 @@ def _figures(moves: list[Any]) -> dict[str, Any]:
 
 
 def run_bench(
-    count: int = 50, seed: int = 1, progress: Callable[[str], None] | None = None
+    count: int = 50,
+    seed: int = 1,
+    progress: Callable[[str], None] | None = None,
+    only: list[str] | None = None,
 ) -> dict[str, Any]:
-    """Each plant commissioned (simulated time), then `count` seeded random moves with the
-    reference model and with the commissioned one."""
+    """Each plant (or those named in `only`) commissioned (simulated time), then `count` seeded
+    random moves with the reference model and with the commissioned one."""
     say = progress or (lambda _: None)
     targets = random_targets(count, seed)
+    plants = bench_plants()
+    unknown = sorted(set(only or ()) - set(plants))
+    if unknown:
+        raise ValueError(f"no bench plant {unknown[0]!r}; the plants: {', '.join(plants)}")
     out: dict[str, Any] = {}
-    for name, plant in bench_plants().items():
+    for name, plant in plants.items():
+        if only and name not in only:
+            continue
         say(f"{name}: commissioning")
         try:
             profile = commission_plant(plant, seed, stage_name=f"simulator, {name}")

@@ -163,11 +163,27 @@ def test_commission_writes_a_profile_and_will_not_overwrite_one(tmp_path: Path) 
     assert again.returncode == 2 and "--out" in again.stderr and "exists" in again.stderr
 
 
-def test_bench_commission_prints_both_models_on_every_plant() -> None:
-    done = run("bench", "commission", "--count", "5", "--json", timeout_s=300)
+def test_bench_jog_shows_slow_jogs_straight_and_stops_where_they_were() -> None:
+    done = run("bench", "jog", "--seeds", "2", "--json")
+    assert done.returncode == 0, done.stderr
+    jogs = json.loads(done.stdout)["jogs"]
+    assert set(jogs) == {"10", "50", "100", "-50", "250"}
+    for v in ("10", "50", "100", "-50"):
+        lo, hi = jogs[v]["speed_um_s"]
+        assert abs(lo / float(v) - 1) < 0.05 and abs(hi / float(v) - 1) < 0.05, jogs[v]
+        assert jogs[v]["worst_off_line_um"] < 0.8 and jogs[v]["worst_after_stop_um"] < 0.8
+        assert jogs[v]["holding_after_stop"] == 2
+    bad = run("bench", "commission", "--plant", "granite")
+    assert bad.returncode == 2 and "no bench plant 'granite'" in bad.stderr, bad.stderr
+
+
+def test_bench_commission_prints_both_models_on_the_plants_asked_for() -> None:
+    names = ["reference", "friction x2", "weak motor (3.0 N/A, 5.5 ohm)"]
+    asked = [a for name in names for a in ("--plant", name)]
+    done = run("bench", "commission", "--count", "5", *asked, "--json", timeout_s=300)
     assert done.returncode == 0, done.stderr
     plants = json.loads(done.stdout)["plants"]
-    assert {"reference", "friction x2", "weak motor (3.0 N/A, 5.5 ohm)"} <= set(plants)
+    assert set(plants) == set(names)
     for name, x in plants.items():
         assert "error" not in x, (name, x)
         assert x["commissioned"]["moves"] == 5 and x["reference"]["moves"] == 5
