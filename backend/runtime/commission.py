@@ -313,7 +313,7 @@ class Commissioning:
             noise = measured.get("sensor_noise_m")
             plant = tune.plant_from_model(measured_only, noise.value if noise else None)
             self.bench.note("tuning")
-            tuned = tune.tune(measured_only, plant)
+            tuned = tune.tune(measured_only, plant, controller=controller)
             if tuned["gains"]:
                 tuned_profile = dataclasses.replace(profile, gains=tuned["gains"])
                 candidates.insert(0, model_from_profile(tuned_profile, old))

@@ -264,14 +264,7 @@ class Servo:
                     )
                 )
                 return
-            # What the old one learned about this stage goes on with the new one (a PID in
-            # between learns nothing and keeps what was learned before it).
-            self._learned.update(self.controller.learned())
-            self.controller = make_controller(new.controller, self.model, self.tick_s)
-            self.controller.adopt(self._learned)
-            self.controller.reset(self.position_m)
-            if self.mode == Mode.HOLDING:
-                self.controller.set_target(self.target_m, self.position_m, self.current_a)
+            self._rebuild_controller(new.controller, self.model)
         self.config = new
         self._emit(cmd.Answer(c.cmd_id, True, None, self.mode))
 
@@ -348,14 +341,20 @@ class Servo:
             reason = f"the model can change only at rest; the stage is {self.mode}"
             self._emit(cmd.Answer(c.cmd_id, False, reason, self.mode))
             return
+        self._rebuild_controller(self.config.controller, c.model)
+        self._emit(cmd.Answer(c.cmd_id, True, None, self.mode))
+
+    def _rebuild_controller(self, name: str, model: NominalModel) -> None:
+        """A controller of this name on this model, at rest. What the old one learned about
+        this stage goes on with the new one (a PID in between learns nothing and keeps what was
+        learned before it); a held target stays held."""
         self._learned.update(self.controller.learned())
-        self.model = c.model
-        self.controller = make_controller(self.config.controller, self.model, self.tick_s)
+        self.model = model
+        self.controller = make_controller(name, model, self.tick_s)
         self.controller.adopt(self._learned)
         self.controller.reset(self.position_m)
         if self.mode == Mode.HOLDING:
             self.controller.set_target(self.target_m, self.position_m, self.current_a)
-        self._emit(cmd.Answer(c.cmd_id, True, None, self.mode))
 
     def _refuse_move(self, move_id: str, reason: str) -> None:
         self._emit(cmd.MoveEnded(move_id, "failed", reason, self.ring.next_seq, self.time_s))

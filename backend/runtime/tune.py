@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from backend.control.model import NominalModel
+from backend.control.tunings import SWITCHING_TUNINGS
 from backend.hardware.sim_stage import Plant, SimulatedStage
 from backend.runtime import commands as cmd
 
@@ -75,13 +76,17 @@ def plant_from_model(model: NominalModel, noise_m: float | None = None) -> Plant
     return ref.replace(**changes)
 
 
-def score(model: NominalModel, plant: Plant, seed: int, count: int = MOVES) -> tuple[int, float]:
+def score(
+    model: NominalModel, plant: Plant, seed: int, count: int = MOVES, controller: str = "hybrid"
+) -> tuple[int, float]:
     """(moves settled within WINDOW_S, median time to settled) over `count` seeded random moves
-    from the middle of the range, in lockstep."""
+    from the middle of the range, in lockstep, with this controller."""
     from backend.runtime.commission import LockstepBench  # the bench's own module imports this
 
     stage = SimulatedStage(plant, seed=seed, initial_position_m=240e-6)
-    config = cmd.ServoConfig.for_sensor(plant.sensor_min_m, plant.sensor_max_m)
+    config = cmd.ServoConfig.for_sensor(
+        plant.sensor_min_m, plant.sensor_max_m, controller=controller
+    )
     rng = np.random.default_rng(seed)
     lo, hi = config.soft_min_m + 40e-6, config.soft_max_m - 40e-6
     targets = [float(t) for t in rng.uniform(lo, hi, count)]
@@ -89,16 +94,16 @@ def score(model: NominalModel, plant: Plant, seed: int, count: int = MOVES) -> t
     return sum(t <= WINDOW_S for t in times), float(np.median(times))
 
 
-def _score_gains(args: tuple[NominalModel, Plant, int, tuple[tuple[str, float], ...]]) -> Any:
-    model, plant, seed, gains = args
-    return score(dataclasses.replace(model, gains=gains), plant, seed)
+def _score_gains(
+    args: tuple[NominalModel, Plant, int, tuple[tuple[str, float], ...], str],
+) -> Any:
+    model, plant, seed, gains, controller = args
+    return score(dataclasses.replace(model, gains=gains), plant, seed, controller=controller)
 
 
-def _base_value(model: NominalModel, name: str) -> float:
-    from backend.control.switching import SwitchingController
-    from backend.control.tunings import SWITCHING_TUNINGS
-
-    tuning = SwitchingController(SWITCHING_TUNINGS["hybrid"], model).tuning
+def _base_value(controller: str, name: str) -> float:
+    """The parameter as the controller's tuning has it."""
+    tuning = SWITCHING_TUNINGS[controller]
     part, _, field_name = name.rpartition(".")
     holder = {"rough": tuning.rough, "ifc": tuning.ifc, "": tuning}[part]
     return float(getattr(holder, field_name))
@@ -110,26 +115,29 @@ def tune(
     seed: int = 11,
     workers: int | None = None,
     progress: Any = None,
+    controller: str = "hybrid",
 ) -> dict[str, Any]:
-    """The gains for `model` (its own, if any, as the start) and how the batch scored them."""
+    """The gains of `controller` (a switching one) for `model` (its own gains, if any, as the
+    start) and how the batch scored them."""
     say = progress or (lambda _text: None)
     workers = workers or max(1, min(os.cpu_count() or 1, 4))
     gains = dict(model.gains)
-    start = _score_gains((model, plant, seed, tuple(sorted(gains.items()))))
+    start = _score_gains((model, plant, seed, tuple(sorted(gains.items())), controller))
     best = start
     evaluated = 1
     context = multiprocessing.get_context("spawn")  # never fork a threaded server
     with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         for factors in ROUNDS:
             for name in PARAMETERS:
-                base = gains.get(name, _base_value(model, name))
+                base = gains.get(name, _base_value(controller, name))
                 lo, hi = BOUNDS.get(name, (0.0, float("inf")))
                 values = [min(max(base * f, lo), hi) for f in factors]
                 values = [v for v in values if v != base]
                 if not values:
                     continue
                 trials = [tuple(sorted({**gains, name: v}.items())) for v in values]
-                results = list(pool.map(_score_gains, [(model, plant, seed, t) for t in trials]))
+                jobs = [(model, plant, seed, t, controller) for t in trials]
+                results = list(pool.map(_score_gains, jobs))
                 evaluated += len(results)
                 for value, result in zip(values, results, strict=True):
                     settled, median = result
