@@ -206,7 +206,7 @@ class Axis {
     const [x0, x1] = span(p.x);
     const line = (ys, cls, dots) => {
       const [y0, y1] = span(ys);
-      const pts = ys.map((y, i) => [((p.x[i] - x0) / (x1 - x0)) * W, H - 4 - ((y - y0) / (y1 - y0)) * (H - 8)]);
+      const pts = ys.map((y, i) => [4 + ((p.x[i] - x0) / (x1 - x0)) * (W - 8), H - 4 - ((y - y0) / (y1 - y0)) * (H - 8)]);
       if (dots) {
         return pts.map(([x, y]) => { const c = document.createElementNS(NS, "circle"); c.setAttribute("cx", x); c.setAttribute("cy", y); c.setAttribute("r", 2.5); c.setAttribute("class", cls); return c; });
       }
