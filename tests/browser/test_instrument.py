@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import io
+import re
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -181,7 +182,9 @@ def test_readouts_show_units_and_no_negative_zero(
     for _ in range(10):
         values = c.snapshot()
         for key in ("position-readout", "vcm-readout", "pzt-readout", "error-readout"):
-            assert not values[key].startswith("-0"), values
+            # A negative zero ("-0", "-0.000"); a reading one count below 0 (-0.010 um at rest
+            # at 0 um, the sensor's noise) is a true value, not one.
+            assert re.fullmatch(r"-0(\.0*)?", values[key]) is None, (key, values[key])
         c.page.wait_for_timeout(50)
 
 
