@@ -336,6 +336,28 @@ def _scenario(args: argparse.Namespace) -> int:
     return 0
 
 
+def _console_server() -> type:
+    import uvicorn
+
+    class ConsoleServer(uvicorn.Server):
+        """uvicorn's server, which says it is up only once it serves with its own signal
+        handlers in place, and stops at once if it was asked to while the console started."""
+
+        def __init__(self, config: uvicorn.Config, announce: Any, asked: list[int]) -> None:
+            super().__init__(config)
+            self._announce = announce
+            self._asked = asked  # signals that came before uvicorn's handlers were in place
+
+        async def startup(self, sockets: Any = None) -> None:
+            await super().startup(sockets)
+            if self._asked:
+                self.should_exit = True
+            elif self.started and not self.should_exit:
+                self._announce()
+
+    return ConsoleServer
+
+
 def _serve(args: argparse.Namespace) -> int:
     import ipaddress
     import signal
@@ -357,6 +379,12 @@ def _serve(args: argparse.Namespace) -> int:
     from backend.runtime.service import ConsoleService
     from backend.runtime.store import StoreError, StoreSpec
 
+    # A SIGTERM or Ctrl-C while the console starts is kept and honoured once uvicorn runs, with
+    # a clean shutdown (a placeholder that swallowed it left a server running that its
+    # supervisor had asked to stop: 1 in 3 quick starts and stops waited for the SIGKILL).
+    asked_to_stop: list[int] = []
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda signum, _frame: asked_to_stop.append(signum))
     token = args.token or os.environ.get("PIEZO_CONSOLE_TOKEN") or None
     try:
         loopback = ipaddress.ip_address(args.host).is_loopback
@@ -447,30 +475,6 @@ def _serve(args: argparse.Namespace) -> int:
     def stage_text(spec: AxisSpec) -> str:
         return "simulator" if spec.stage.simulated else service.ready[spec.name].stage_url
 
-    stages = (
-        f"stage: {stage_text(axes[0])}"
-        if len(axes) == 1
-        else "axes: " + ", ".join(f"{a.name} ({stage_text(a)})" for a in axes)
-    )
-    print(
-        f"piezo-console: console at http://{host}:{port}/  (API /api/v1, docs /docs; "
-        f"{stages}; data: {data_dir}; index: {service.recorder.store.where})",
-        flush=True,
-    )
-    for spec in axes:
-        ready = service.ready[spec.name]
-        board = ""
-        if not spec.stage.simulated:
-            board = (
-                f"; the board runs on its own clock, {ready.horizon_ticks} ms of commands ahead"
-                if ready.board_realtime
-                else "; the board runs in lockstep"
-            )
-        print(
-            f"piezo-console: axis {spec.name}: control loop in process {ready.pid}, "
-            f"{ready.realtime_text}{board}",
-            flush=True,
-        )
     config = uvicorn.Config(
         app,
         log_level="warning",
@@ -482,11 +486,38 @@ def _serve(args: argparse.Namespace) -> int:
         ws_max_size=MAX_FRAME_BYTES,  # a larger frame closes its socket with 1009
         h11_max_incomplete_event_size=32 * 1024,
     )
+
+    def announce() -> None:
+        """The start-up lines, once the server answers with its own signal handlers (a
+        supervisor that waits for them may stop it at once)."""
+        stages = (
+            f"stage: {stage_text(axes[0])}"
+            if len(axes) == 1
+            else "axes: " + ", ".join(f"{a.name} ({stage_text(a)})" for a in axes)
+        )
+        print(
+            f"piezo-console: console at http://{host}:{port}/  (API /api/v1, docs /docs; "
+            f"{stages}; data: {data_dir}; index: {service.recorder.store.where})",
+            flush=True,
+        )
+        for spec in axes:
+            ready = service.ready[spec.name]
+            board = ""
+            if not spec.stage.simulated:
+                board = (
+                    f"; the board runs on its own clock, {ready.horizon_ticks} ms of commands ahead"
+                    if ready.board_realtime
+                    else "; the board runs in lockstep"
+                )
+            print(
+                f"piezo-console: axis {spec.name}: control loop in process {ready.pid}, "
+                f"{ready.realtime_text}{board}",
+                flush=True,
+            )
+
     # uvicorn shuts down cleanly on SIGTERM/SIGINT, then re-raises the signal against the
-    # handlers it found; with these no-op handlers the clean shutdown ends in exit status 0.
-    signal.signal(signal.SIGTERM, lambda *_: None)
-    signal.signal(signal.SIGINT, lambda *_: None)
-    uvicorn.Server(config).run(sockets=[sock])
+    # handlers it found: the ones above, so the clean shutdown ends in exit status 0.
+    _console_server()(config, announce, asked_to_stop).run(sockets=[sock])
     print("piezo-console: stopped, drives at zero", flush=True)
     return 0
 
