@@ -174,11 +174,12 @@ class Axis:
             received_wall=time.time(),
         )
         self.moves.add(record)
-        self.loop.send(cmd.Move(record.move_id, target_m, start_mono))
+        stops = self.shared.stop_rung  # read before sending: a Stop after this one ends it
+        self.loop.send(cmd.Move(record.move_id, target_m, start_mono, stops))
         return record
 
     def jog(self, velocity_m_s: float) -> None:
-        self.loop.send(cmd.JogVelocity(velocity_m_s))
+        self.loop.send(cmd.JogVelocity(velocity_m_s, self.shared.stop_rung))
 
     def jog_stop(self) -> None:
         self.loop.send(cmd.JogStop())

@@ -52,11 +52,16 @@ class Move:
     # A coordinated move starts at the tick whose deadline (time.monotonic) reaches this, on
     # every axis alike; 0: at once.
     start_mono: float = 0.0
+    # How many Stops the server had rung for this axis when it sent the move (None: no server,
+    # as in a scenario). A Stop rung after it ends the move even when the loop reads both in
+    # the same tick (it reads the doorbells before the pipe).
+    stops_before: int | None = None
 
 
 @dataclass(frozen=True, slots=True)
 class JogVelocity:
     velocity_m_s: float
+    stops_before: int | None = None  # as Move's: a Stop rung after it ends it unstarted
 
 
 @dataclass(frozen=True, slots=True)

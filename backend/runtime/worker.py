@@ -340,6 +340,8 @@ class _Clock:
                 c = self.commands.recv()
                 if isinstance(c, cmd.Shutdown):
                     return False
+                if isinstance(c, cmd.Move | cmd.JogVelocity) and self._stopped_since(c):
+                    continue
                 if isinstance(c, cmd.Move) and c.start_mono > 0.0:
                     self.timed.append(c)
                     self.timed_due = min(self.timed_due, c.start_mono)
@@ -352,6 +354,26 @@ class _Clock:
                     servo.fault_now(f"command {type(c).__name__} failed: {exc}")
         except (EOFError, OSError):
             return False  # the server is gone
+        return True
+
+    def _stopped_since(self, c: cmd.Move | cmd.JogVelocity) -> bool:
+        """A Stop was rung after the move or jog was sent (the doorbell, read first, may have
+        come in the same tick): it ends unstarted (a move: stopped), and the table stays
+        halted where that Stop left it."""
+        if c.stops_before is None or c.stops_before >= self.stop_seen:
+            return False
+        if isinstance(c, cmd.JogVelocity):
+            return True
+        move = c
+        self.outbox.put(
+            cmd.MoveEnded(
+                move.move_id,
+                "stopped",
+                "stop (sent after this move, before it started)",
+                self.shared.ring.next_seq,
+                self.servo.time_s,
+            )
+        )
         return True
 
     def _drop_timed(self, why: str) -> None:

@@ -200,3 +200,48 @@ def _alive(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().split(") ", 1)[1][0] != "Z"
     except (FileNotFoundError, IndexError):
         return False
+
+
+def test_a_stop_sent_after_a_move_wins_though_the_loop_reads_both_in_one_tick(
+    server: Server,
+) -> None:
+    """The loop is held (SIGSTOP) while the move and then the Stop are accepted, so that it
+    reads both at its next tick: the Stop's doorbell first, then the move from its pipe. The
+    move must end stopped and the table stay where it was, held. (The hold is well within the
+    loop's hang limit; a trial the watchdog cut short anyway is made again, never judged.)"""
+    with server.client() as client:
+        move_and_settle(client, target_um=120.0)
+        for _ in range(5):
+            before = client.get("/diagnostics").json()["loop_restarts"]
+            pid = _loop_pid(client)
+            os.kill(pid, signal.SIGSTOP)
+            try:
+                moving = move(client, target_um=400.0)
+                assert client.post("/stop").status_code == 202
+            finally:
+                os.kill(pid, signal.SIGCONT)
+            record = wait_for_move_end(client, moving)
+            if client.get("/diagnostics").json()["loop_restarts"] == before:
+                break
+            assert client.post("/reset").status_code == 202  # replaced: try again
+            move_and_settle(client, target_um=120.0)
+        else:
+            raise AssertionError("the loop was replaced in every trial")
+        assert record["status"] == "stopped", record
+        state = wait_for_state(client, lambda s: s["mode"] in ("holding", "idle"), 3.0, "at rest")
+        assert abs(state["position_um"] - 120.0) < 0.5, state  # the move never ran
+        # Had it started, a 280 um move would be well under way 0.3 s of stage time later.
+        later = wait_for_state(
+            client, lambda s: s["time_s"] > state["time_s"] + 0.3, 5.0, "0.3 s later"
+        )
+        assert abs(later["position_um"] - 120.0) < 0.5, later
+
+
+def wait_for_move_end(client: httpx.Client, move_id: str) -> dict[str, Any]:
+    deadline = time.monotonic() + 10.0
+    while True:
+        record: dict[str, Any] = client.get(f"/moves/{move_id}").json()
+        if record["status"] not in ("queued", "moving"):
+            return record
+        assert time.monotonic() < deadline, record
+        time.sleep(0.01)

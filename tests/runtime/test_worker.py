@@ -1,0 +1,115 @@
+"""The loop process's tick, without a server: its doorbells and its pipe, read in the order the
+loop reads them, over the simulated stage and real shared memory and pipes."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections.abc import Iterator
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+
+import pytest
+
+from backend.control.model import NominalModel
+from backend.hardware.sim_stage import SimulatedStage
+from backend.records import Mode
+from backend.runtime import commands as cmd
+from backend.runtime.servo import Servo
+from backend.runtime.shared import AxisShared
+from backend.runtime.worker import LoopSpec, StageSpec, _Clock, _Outbox
+
+
+@dataclass
+class Loop:
+    clock: _Clock
+    shared: AxisShared
+    commands: Connection  # the server's end of the command pipe
+    events: Connection  # the server's end of the event pipe
+
+    def tick(self) -> None:
+        """One exchange as the loop's clock makes it, without the wall clock."""
+        clock, stage, servo = self.clock, self.clock.stage, self.clock.servo
+        assert clock._inbox()
+        stage.refresh()
+        n = stage.collect()
+        for i in range(n):
+            servo.tick(stage.readings[i], i == n - 1)
+        stage.advance()
+
+    def received(self) -> list[object]:
+        out = []
+        while self.events.poll(0):
+            out.append(self.events.recv()[1])
+        return out
+
+    def ended(self, move_id: str) -> cmd.MoveEnded:
+        found = [e for e in self.received() if isinstance(e, cmd.MoveEnded)]
+        found = [e for e in found if e.move_id == move_id]
+        assert len(found) == 1, found
+        return found[0]
+
+
+@pytest.fixture
+def loop() -> Iterator[Loop]:
+    shared = AxisShared.create("worker-test")
+    stage = SimulatedStage(seed=0, initial_position_m=100e-6)
+    config = cmd.ServoConfig.for_sensor(-10e-6, 490e-6)
+    commands_rx, commands_tx = mp.Pipe(duplex=False)
+    events_rx, events_tx = mp.Pipe(duplex=False)
+    outbox = _Outbox(events_tx)
+    servo = Servo(stage, config, NominalModel.reference(), shared.ring, outbox.put, None)
+    servo.observe(stage.readings[stage.collect() - 1])
+    spec = LoopSpec("x", StageSpec(), config, shared.path)
+    clock = _Clock(stage, servo, shared, commands_rx, outbox, spec, [True])
+    try:
+        for _ in range(20):
+            Loop(clock, shared, commands_tx, events_rx).tick()
+        yield Loop(clock, shared, commands_tx, events_rx)
+    finally:
+        stage.close()
+        shared.close()
+
+
+def test_a_stop_rung_after_a_move_was_sent_ends_it_though_both_arrive_in_one_tick(
+    loop: Loop,
+) -> None:
+    """The server sends the move (down the pipe), then a Stop rings the doorbell; the loop,
+    which reads the doorbell first, sees both in the same tick. The move must not run."""
+    at = loop.clock.servo.position_m
+    loop.commands.send(cmd.Move("m1", 300e-6, 0.0, loop.shared.stop_rung))
+    loop.shared.ring_stop()
+    for _ in range(50):
+        loop.tick()
+    ended = loop.ended("m1")
+    assert ended.status == "stopped", ended
+    servo = loop.clock.servo
+    assert servo.mode in (Mode.IDLE, Mode.HOLDING), servo.mode
+    assert abs(servo.position_m - at) < 0.1e-6  # the table stayed where the Stop found it
+
+
+def test_a_coordinated_move_sent_before_a_stop_in_the_same_tick_never_starts(
+    loop: Loop,
+) -> None:
+    loop.commands.send(cmd.Move("m1", 300e-6, 1.0, loop.shared.stop_rung))  # due long ago
+    loop.shared.ring_stop()
+    loop.tick()
+    assert loop.ended("m1").status == "stopped"
+    assert not loop.clock.timed
+
+
+def test_a_move_sent_after_the_stop_runs(loop: Loop) -> None:
+    loop.shared.ring_stop()
+    loop.commands.send(cmd.Move("m2", 110e-6, 0.0, loop.shared.stop_rung))
+    for _ in range(400):
+        loop.tick()
+    assert loop.ended("m2").status == "settled"
+
+
+def test_a_jog_sent_before_a_stop_in_the_same_tick_never_starts(loop: Loop) -> None:
+    at = loop.clock.servo.position_m
+    loop.commands.send(cmd.JogVelocity(200e-6, loop.shared.stop_rung))
+    loop.shared.ring_stop()
+    for _ in range(100):
+        loop.tick()
+    assert loop.clock.servo.mode is not Mode.JOGGING
+    assert abs(loop.clock.servo.position_m - at) < 0.1e-6
