@@ -2,12 +2,12 @@
 
 Commands go down a pipe, written by the request without ever blocking (a backlog waits for a
 flusher thread when the pipe is full); Stop and E-STOP also ring doorbells in shared memory,
-which the loop reads at every tick. Events come up another pipe
-to a pump thread. A watchdog thread looks at the loop's heartbeat every few milliseconds: a
-process that ended, a loop that has not ticked for HANG_S, or an E-STOP not taken within
-ESTOP_ACK_S is killed and replaced by a new process that starts latched in fault with the cause,
-so the state stays readable, the drives are at zero (a board's horizon and watchdog see to it
-when the process that drove it is gone) and Reset works as after any fault.
+which the loop reads at every tick. Events come up another pipe to a pump thread. A watchdog
+thread looks at the loop's heartbeat every few milliseconds: a process that ended, a loop that
+has not ticked for as long as its stage can go unattended (`hang_limit_s`), or an E-STOP not
+taken within ESTOP_ACK_S is killed and replaced by a new process that starts latched in fault
+with the cause, so the state stays readable, the drives are at zero (a board's horizon and
+watchdog see to it when the process that drove it is gone) and Reset works as after any fault.
 """
 
 from __future__ import annotations
@@ -25,26 +25,49 @@ from dataclasses import replace
 from multiprocessing.connection import Connection
 from typing import Any
 
+from backend.hardware.stage import TICK_S
 from backend.runtime import commands as cmd
 from backend.runtime.shared import AxisShared
 from backend.runtime.worker import Failed, LoopSpec, Ready, main
 
-HANG_S = 0.05  # a loop that has not ticked for this long is hung
+# A loop is hung when its stage can no longer go on without it. A board on its own clock plays
+# the plan it was sent: the loop is hung when that plan would run out (the board then zeroes its
+# drives by itself), never sooner, at whatever priority the loop got. A stage that waits for the
+# loop (the simulator, a lockstep board) goes on only when the loop does: a busy host's pause
+# costs nothing there, and the loop is hung after UNTIMED_HANG_S, the wire protocol's heartbeat
+# watchdog (a lockstep board zeroes its drives after as long a silence). A fixed 50 ms limit
+# replaced a loop that the compose demo's busy host paused for 87 ms while its board still had
+# 13 ms of a 100 ms plan to play.
+UNTIMED_HANG_S = 0.25
 ESTOP_ACK_S = 0.05  # an e-stop the loop has not taken within this is forced
 WATCH_S = 0.005
 START_TIMEOUT_S = 60.0
 _CTX = mp.get_context("spawn")
 
 
+_PF_EXITING = 0x4  # /proc/PID/stat's flags: the process has begun to exit
+
+
 def _ending(pid: int | None) -> bool:
-    """The process has ended and is being torn down (a zombie), though not yet reaped."""
+    """The process is ending (killed, exiting, a zombie), though not yet reaped. Tearing down
+    a process with locked memory takes tens of milliseconds, in which it neither ticks nor is
+    a zombie yet: its flags say it is exiting (a SIGKILLed loop read as hung without this)."""
     if pid is None:
         return False
     try:
         with open(f"/proc/{pid}/stat", encoding="ascii") as f:
-            return f.read().rsplit(") ", 1)[1][:1] in ("Z", "X")
-    except (OSError, IndexError):
+            fields = f.read().rsplit(") ", 1)[1].split()
+        return fields[0] in ("Z", "X") or bool(int(fields[6]) & _PF_EXITING)
+    except (OSError, IndexError, ValueError):
         return False
+
+
+def hang_limit_s(ready: Ready) -> float:
+    """How long the loop of this stage may go without an exchange before it is hung: the plan
+    a board on its own clock was sent, else the heartbeat watchdog's time."""
+    if ready.board_realtime:
+        return ready.horizon_ticks * TICK_S
+    return UNTIMED_HANG_S
 
 
 class LoopStartError(RuntimeError):
@@ -118,6 +141,7 @@ class LoopProcess:
         self.failure: str | None = None
         self.lost: str | None = None  # the latest cause the watchdog acted on
         self.restarts = 0
+        self.hang_s = UNTIMED_HANG_S  # the running loop's (hang_limit_s), once it is ready
         self._threads: list[threading.Thread] = []
 
     # --- life ----------------------------------------------------------------------------------
@@ -211,6 +235,7 @@ class LoopProcess:
                     self._ready.set()
                 return
             if isinstance(event, Ready):
+                self.hang_s = hang_limit_s(event)
                 self.ready = event
                 self._ready.set()
             elif isinstance(event, Failed):
@@ -224,7 +249,7 @@ class LoopProcess:
         while not self._closing:
             time.sleep(WATCH_S)
             now = time.monotonic()
-            late = now - last > HANG_S / 2  # this thread was not running: judge nothing
+            late = now - last > self.hang_s / 2  # this thread was not running: judge nothing
             last = now
             if self._closing or late or self.ready is None:
                 continue
@@ -236,17 +261,14 @@ class LoopProcess:
     def _verdict(self, now: float) -> str | None:
         proc = self._proc
         if proc is not None and (not proc.is_alive() or _ending(proc.pid)):
-            proc.join(5.0)  # a process with locked memory takes a while to be torn down
-            code = proc.exitcode
-            if code is not None and code < 0:
-                with contextlib.suppress(ValueError):
-                    return f"control loop process killed by {signal.Signals(-code).name}"
-            return f"control loop process ended (exit status {code})"
+            return self._ended(proc)
         beat = self.shared.heartbeat()
-        if beat > 0.0 and now - beat > HANG_S:
+        if beat > 0.0 and now - beat > self.hang_s:
+            if proc is not None and _ending(proc.pid):  # it began to exit meanwhile
+                return self._ended(proc)
             return (
                 f"control loop stopped ticking: no exchange for {(now - beat) * 1e3:.0f} ms "
-                f"(limit {HANG_S * 1e3:g} ms)"
+                f"(limit {self.hang_s * 1e3:g} ms)"
             )
         due = self._estop_due
         if due is not None:
@@ -256,6 +278,15 @@ class LoopProcess:
             elif now > due:
                 return f"e-stop: the control loop did not take it within {ESTOP_ACK_S * 1e3:g} ms"
         return None
+
+    @staticmethod
+    def _ended(proc: Any) -> str:
+        proc.join(5.0)  # a process with locked memory takes a while to be torn down
+        code = proc.exitcode
+        if code is not None and code < 0:
+            with contextlib.suppress(ValueError):
+                return f"control loop process killed by {signal.Signals(-code).name}"
+        return f"control loop process ended (exit status {code})"
 
     def _replace(self, reason: str) -> None:
         """Kill what is there, report the loss, start a new loop latched with the cause."""
