@@ -76,7 +76,8 @@ def verdict(worst_ms: float) -> dict[str, Any]:
         )
         text = (
             f"this host can drive a board on its own clock: the worst wake-up was "
-            f"{worst_ms:.1f} ms late; a horizon of {horizon} ms covers it twice over{flag}"
+            f"{worst_ms:.1f} ms late; a horizon of {horizon} ms covers it twice over{flag}; "
+            "the loop's watchdog judges it hung only once that plan would have run out"
         )
     else:
         text = (

@@ -30,16 +30,18 @@ from backend.hardware.protocol import MsgType
 from backend.hardware.stage import KEEPALIVE_S, TICK_S, DrivePlan, Stage, StageFault
 
 RTT_HISTORY = 1 << 17
-# Ticks of planned commands a realtime board gets, by link: 50 ms (a serial line at 4 Mbaud
-# carries about 80 commands a tick). 100 ms over TCP covered the longest pauses of a busy VM,
-# but the compose demo and the late-host test then faulted on stale plays (its resends wait a
-# quarter of the horizon): kept at 50 until that is understood; --horizon-ms sets it.
-TCP_HORIZON_TICKS = 50
-SERIAL_HORIZON_TICKS = 50
-# A console without real-time priority (a user's process, a container) pauses for longer: on a
-# 2-core VM with two CPU hogs beside it, 53 to 93 ms, past the 50 ms horizon (3 faults in 4
-# minutes of the compose demo's moves). Its default horizon is this long instead.
-TCP_HORIZON_TICKS_UNPRIORITISED = 100
+# Ticks of planned commands a realtime board gets, by link and by the priority the console's
+# loop got. The plan must outlast the longest pause the host really has, since the loop is
+# judged hung when its plan would run out (backend.runtime.loopproc.hang_limit_s): on a shared
+# 2-core VM with two CPU hogs beside it the whole machine paused for 40 to 65 ms now and then
+# with the loop at SCHED_FIFO, and a loop at normal priority (a user's process, a container) for
+# 53 to 93 ms. So 100 ms at real-time priority and 200 ms (the most a plan holds) without; a
+# serial line at 4 Mbaud carries about 80 commands a tick, its most. The stale-commands rule
+# judges over a window three horizons long, so that one pause the plan covers is no fault
+# (backend.runtime.supervisor). --horizon-ms sets it.
+TCP_HORIZON_TICKS = 100
+SERIAL_HORIZON_TICKS = 80
+TCP_HORIZON_TICKS_UNPRIORITISED = 200
 SERIAL_HORIZON_TICKS_UNPRIORITISED = 80  # what 4 Mbaud carries each tick at most
 LINK_PATIENCE_S = 0.2  # a realtime board's link is lost after this long without a reply
 # A realtime tick moves about 330 bytes (READINGS and EXCHANGE with their replies): 4 Mbaud

@@ -63,7 +63,7 @@ class Servo:
         self._learned: dict[str, float] = {}  # carried across controller changes
         # On a board with a horizon, readings further apart than it mean the board stopped.
         gap_limit = max(stage.horizon_ticks, 3) * self.tick_s
-        self.supervisor = Supervisor(self.tick_s, gap_limit)
+        self.supervisor = Supervisor(self.tick_s, gap_limit, stage.horizon_ticks)
         self.plan = DrivePlan()
         self._horizon = stage.horizon_ticks
         self.mode = Mode.FAULT if fault else Mode.IDLE

@@ -16,13 +16,17 @@ from backend.runtime.commands import ServoConfig
 STUCK_TRAVEL_M = 5e-6  # a following-error fault after less travel than this: the table is stuck
 # A board on its own clock plays predictions while the console is late. Now and then that is
 # what the horizon is for; most of the time it means the host or the link cannot keep up, and
-# the loop is closed too late to be stable. Judged over STALE_WINDOW_S (an exponential
-# average). A longer window (0.5 s) let one pause as long as the horizon pass, but in a
-# 10-minute bench on a busy 2-core VM a table then ran out of the sensor's range once: the
-# console faults early instead.
+# the loop is closed too late to be stable. Judged over a window (an exponential average) of
+# at least STALE_WINDOW_S and STALE_WINDOWS_PER_HORIZON horizons: one pause that the plan
+# covers, however long, is no fault (a pause of a whole horizon fills 1 - exp(-1/3) = 28 % of
+# such a window), so the rule never fires before the plan would have run out; a console late
+# over and over is one. (With a fixed 0.2 s window a 100 ms horizon's pauses tripped it, and a
+# plan's first 15 ms follow the reference and then let the coil current fall to zero, so a
+# table the console does not see coasts to rest, backend.control.rough.BLIND_TRACK_TICKS.)
 STALE_DEPTH_TICKS = 3
 STALE_SHARE = 0.35
 STALE_WINDOW_S = 0.2
+STALE_WINDOWS_PER_HORIZON = 3.0
 # An exchange that brings several readings means the console was late; now and then is what the
 # horizon is for, many exchanges in a row mean it cannot keep up at all. Three in a row (of at
 # most 14 readings each) faulted about once in ten minutes of a busy 2-core VM; a plan played
@@ -44,12 +48,16 @@ class Supervisor:
         "_tick_s",
         "_x1",
         "_x2",
+        "stale_window_s",
     )
 
-    def __init__(self, tick_s: float, gap_limit_s: float) -> None:
+    def __init__(self, tick_s: float, gap_limit_s: float, horizon_ticks: int = 1) -> None:
         self._tick_s = tick_s
         self._gap_limit_s = gap_limit_s  # readings further apart than this: readings were lost
-        self._stale_decay = math.exp(-tick_s / STALE_WINDOW_S)
+        self.stale_window_s = max(
+            STALE_WINDOW_S, STALE_WINDOWS_PER_HORIZON * horizon_ticks * tick_s
+        )
+        self._stale_decay = math.exp(-tick_s / self.stale_window_s)
         self.forget()
 
     def forget(self) -> None:
@@ -93,7 +101,8 @@ class Supervisor:
         if self._stale > STALE_SHARE:
             return (
                 f"commands reach the board too late: for more than {STALE_SHARE:.0%} of the "
-                f"last {STALE_WINDOW_S:g} s it played predictions over {STALE_DEPTH_TICKS} ticks "
+                f"last {self.stale_window_s:g} s it played predictions over {STALE_DEPTH_TICKS} "
+                "ticks "
                 "old (the host or the link is too slow for a board on its own clock)"
             )
         if gap > self._gap_limit_s:

@@ -37,3 +37,20 @@ def test_a_board_whose_replies_always_come_late_faults_within_a_tenth_of_a_secon
     paused = Supervisor(1e-3, 0.2)
     depths = [0] * 300 + list(range(20)) + [0] * 300
     assert all(paused.check_reading(r, config, active=True) is None for r in _readings(depths))
+
+
+def test_one_pause_the_plan_covers_is_no_fault_at_any_horizon_but_steady_lateness_is() -> None:
+    """The stale-commands rule agrees with the horizon: one pause of nearly a whole horizon
+    (the board played all but the last of its commands) passes, for the horizons a loop gets
+    at real-time and at normal priority; a board whose every reply comes late still faults
+    within a few tenths of a second."""
+    config = ServoConfig.for_sensor(-10e-6, 490e-6)
+    for horizon in (50, 100, 200):
+        paused = Supervisor(1e-3, horizon * 1e-3, horizon)
+        depths = [0] * 300 + list(range(horizon)) + [0] * 300
+        problems = [paused.check_reading(r, config, active=True) for r in _readings(depths)]
+        assert all(p is None for p in problems), (horizon, [p for p in problems if p][:1])
+        late = Supervisor(1e-3, horizon * 1e-3, horizon)
+        problems = [late.check_reading(r, config, active=True) for r in _readings([10] * 1000)]
+        first = next(k for k, p in enumerate(problems) if p is not None)
+        assert first < 300, (horizon, first)
