@@ -13,6 +13,33 @@ from playwright.sync_api import Browser, Playwright, sync_playwright
 from backend.benchmarks.console import CHROMIUM, CHROMIUM_ARGS
 from tests.postgres import fresh_database, postgres_server
 
+# The files that take longest, longest first: the parallel suite (pytest-xdist, a file per
+# worker at a time) starts them first, so that no long file starts last and runs on alone.
+LONGEST_FIRST = (
+    "tests/api/test_schemathesis.py",
+    "tests/backend/test_cli.py",
+    "tests/api/test_commission.py",
+    "tests/browser/test_instrument.py",
+    "tests/browser/test_console_page.py",
+    "tests/control/test_commissioning.py",
+    "tests/browser/test_commission_page.py",
+    "tests/ioc/test_ioc.py",
+    "tests/sim/test_integrator.py",
+    "tests/api/test_axes.py",
+    "tests/device/test_console.py",
+    "tests/api/test_profile.py",
+)
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    rank = {path: k for k, path in enumerate(LONGEST_FIRST)}
+    root = Path(__file__).resolve().parents[1]
+
+    def key(item: pytest.Item) -> int:
+        return rank.get(item.path.relative_to(root).as_posix(), len(rank))
+
+    items.sort(key=key)  # stable: within a file, and among the rest, the order stays
+
 
 @pytest.fixture(scope="session")
 def playwright_driver() -> Iterator[Playwright]:
