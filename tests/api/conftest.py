@@ -137,9 +137,11 @@ def token_server(start_server: Callable[..., Server], tmp_path: Path) -> Server:
     return start_server(tmp_path, "--token", "secret")
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def shared_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    """One server for the tests that leave it at rest: they share its startup cost."""
+    """One server for a module's tests that leave it at rest: they share its startup cost.
+    Per module, not per session: an idle console's loop takes a quarter of a core, and a
+    worker of the parallel suite would keep one for the whole run."""
     server = Server(tmp_path_factory.mktemp("shared-console"))
     yield server
     server.terminate()
