@@ -29,6 +29,7 @@ SETTLED_HOLD_S = 0.2  # in position this long and a move counts as finished
 JOG_DEADMAN_S = 0.5
 RECOVER_SPEED_M_S = 200e-6  # a reset beyond the sensor's range jogs back in this fast
 RECOVER_S = 3.0  # and faults if the reading is not back in range this soon
+GAP_SLACK_TICKS = 5  # readings missing: that long beyond the horizon
 RECOVER_IN_RANGE_TICKS = 5  # readings in range before it halts
 IN_POSITION_SLACK = 1 + 1e-6  # "within 10 nm" whatever the float rounding
 REPLAN_M = 10e-6  # a rough move this far off its reference after a late host is planned again
@@ -61,8 +62,10 @@ class Servo:
         self._emit = emit or (lambda _event: None)
         self.controller: Controller = make_controller(config.controller, model, self.tick_s)
         self._learned: dict[str, float] = {}  # carried across controller changes
-        # On a board with a horizon, readings further apart than it mean the board stopped.
-        gap_limit = max(stage.horizon_ticks, 3) * self.tick_s
+        # On a board with a horizon, readings further apart than it mean the board stopped. A
+        # few ticks beyond it: the board says so itself (HORIZON) in the reading at the end of
+        # its plan, the better reason (with the gap limit at the horizon the two tied).
+        gap_limit = (max(stage.horizon_ticks, 3) + GAP_SLACK_TICKS) * self.tick_s
         self.supervisor = Supervisor(self.tick_s, gap_limit, stage.horizon_ticks)
         self.plan = DrivePlan()
         self._horizon = stage.horizon_ticks
