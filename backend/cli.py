@@ -639,9 +639,15 @@ def _bench_realtime(args: argparse.Namespace) -> int:
         raise _UsageError(f"--axes must be 1..8, got {args.axes}")
     if args.horizon_ms is not None and not 1 <= args.horizon_ms <= 200:
         raise _UsageError(f"--horizon-ms must be 1..200, got {args.horizon_ms}")
-    result = run_bench(
-        args.minutes, args.clients, args.hogs, args.lockstep_moves, args.axes, args.horizon_ms
-    )
+    if args.url is not None:
+        from backend.benchmarks.realtime import run_against
+
+        token = args.token or os.environ.get("PIEZO_CONSOLE_TOKEN")
+        result = run_against(args.url, args.minutes, args.clients, args.hogs, token)
+    else:
+        result = run_bench(
+            args.minutes, args.clients, args.hogs, args.lockstep_moves, args.axes, args.horizon_ms
+        )
     _print_json_or_table(result, args.json, format_table(result))
     return 0
 
@@ -850,9 +856,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--horizon-ms",
         type=int,
         default=None,
-        help="each board's command horizon, ms (default: the link's, 50 over TCP; 100 where "
+        help="each board's command horizon, ms (default: the link's, 100 over TCP; 200 where "
         "the loop did not get real-time priority)",
     )
+    b_rt.add_argument(
+        "--url",
+        help="drive this running console's first axis instead (the compose demo, say): the "
+        "same moves, clients and hogs, no lockstep run and no stall",
+    )
+    b_rt.add_argument("--token", help="with --url: the console's token")
     b_rt.set_defaults(run=_bench_realtime)
 
     b_st = bench_sub.add_parser(

@@ -347,6 +347,41 @@ def _run(
             p.stop()
 
 
+def run_against(
+    url: str, minutes: float, clients: int = 20, hogs: int = 2, token: str | None = None
+) -> dict[str, Any]:
+    """The same moves, clients and hogs against a console that runs already (the compose
+    demo, say), on its first axis; no lockstep run and no stall (the bench owns neither
+    process). The figures of its realtime run."""
+    count = max(2, round(minutes * 60.0 / MOVE_PERIOD_S))
+    rng = np.random.default_rng(7)
+    base = url.rstrip("/").removeprefix("http://")
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    stop = threading.Event()
+    hog_procs = _hogs(hogs)
+    try:
+        with httpx.Client(base_url=f"http://{base}/api/v1", timeout=10.0, headers=headers) as http:
+            axis = http.get("/axes").json()[0]["name"]
+            targets = {axis: [float(v) for v in rng.uniform(20.0, 480.0, size=count)]}
+            thread, readers = _readers(base, clients, stop)
+            take_lease(http)
+            result = _moves(http, targets)
+            diag = http.get(f"/axes/{axis}/diagnostics").json()
+            result["diagnostics"] = {k: diag.get(k) for k in DIAGNOSTICS}
+            result["horizon"] = _horizon(diag)
+            stop.set()
+            thread.join(5.0)
+            result["ws_clients"] = clients
+            result["ws_samples_lost"] = sum(r.get("lost", 0) for r in readers)
+            http.delete("/lease")
+    finally:
+        stop.set()
+        for hog in hog_procs:
+            hog.kill()
+            hog.wait()
+    return {"minutes": minutes, "hogs": hogs, "axes": [axis], "url": url, "realtime": result}
+
+
 def run_bench(
     minutes: float,
     clients: int = 20,
@@ -355,7 +390,7 @@ def run_bench(
     axes: int = 1,
     horizon_ms: int | None = None,
 ) -> dict[str, Any]:
-    """horizon_ms: each board's command horizon (default: the link's, 50 ms over TCP)."""
+    """horizon_ms: each board's command horizon (default: the link's)."""
     hogs = 2 if hogs is None else hogs
     count = max(2, round(minutes * 60.0 / MOVE_PERIOD_S))
     rng = np.random.default_rng(7)
@@ -379,23 +414,31 @@ def run_bench(
 
 
 def format_table(r: dict[str, Any]) -> str:
-    rt, lock = r["realtime"], r["lockstep"]
+    rt = r["realtime"]
+    lock = r.get("lockstep")
     d = rt["diagnostics"]
     h = rt["horizon"]
     st = rt.get("stall", {})
+    where = (
+        f"the console at {r['url']}"
+        if "url" in r
+        else f"{len(r['axes'])} axis(es), each on an emulator --realtime over TCP"
+    )
     lines = [
-        f"{len(r['axes'])} axis(es), each on an emulator --realtime over TCP, "
-        f"{r['minutes']:g} min, a move every 1.5 s per axis, "
+        f"{where}, {r['minutes']:g} min, a move every 1.5 s per axis, "
         f"{rt['ws_clients']} WebSocket clients, recorder on, {r['hogs']} CPU hogs:",
         f"  {'':<12} {'moves':>6} {'faults':>7} {'settled<=1.5s':>14} {'p50':>8} {'p95':>8}",
     ]
     for name, x in (("realtime", rt), ("lockstep", lock)):
+        if x is None:
+            continue
         lines.append(
             f"  {name:<12} {x['moves']:>6} {x['faults']:>7} {100 * x['settled_share']:>13.1f}% "
             f"{x['settle_p50_s']:>7.3f}s {x['settle_p95_s']:>7.3f}s"
         )
+    if lock is not None:
+        lines.append(f"  settle p50 realtime / lockstep: {r['settle_p50_ratio']:.3f}")
     lines += [
-        f"  settle p50 realtime / lockstep: {r['settle_p50_ratio']:.3f}  [issue: within 1.2]",
         f"  host lateness (loop process, {d['realtime_text']}): p50 {d['lag_median_ms']:.3f} ms, "
         f"p99 {d['lag_p99_ms']:.3f}, p99.9 {d['lag_p999_ms']:.3f}, max {d['lag_max_ms']:.1f} ms",
         f"  horizon: {h['ticks_beyond_3']} of {h['ticks_played']} ticks played from a prediction "
