@@ -139,10 +139,16 @@ def _killed_mid_move(data_dir: Path) -> dict[str, Any]:
     with httpx.Client(base_url=f"{console.base_url}/api/v1", timeout=10.0) as http:
         before = {r["run_id"] for r in _all(http, "/runs")}
         http.headers[LEASE_HEADER] = http.post("/lease").json()["lease_token"]
-        http.post("/move", json={"target_um": 30.0})
-        time.sleep(1.5)
+        move_id = http.post("/move", json={"target_um": 30.0}).json()["move_id"]
+        deadline = time.monotonic() + 10.0
+        while http.get(f"/moves/{move_id}").json()["status"] in ("queued", "moving"):
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the move to 30 um did not end: {http.get('/state').text}")
+            time.sleep(0.05)
         for _ in range(KILL_AFTER_RENEWALS):
-            http.post("/jog/continuous", json={"velocity_um_s": 200.0}).raise_for_status()
+            jog = http.post("/jog/continuous", json={"velocity_um_s": 200.0})
+            if jog.status_code != 202:
+                raise RuntimeError(f"jog refused: {jog.status_code} {jog.text}")
             time.sleep(0.2)
         last = http.get("/state").json()
         console.kill()

@@ -23,6 +23,8 @@ SEED = 20261215
 # Per operation and phase. With the token: about 4,300 requests in 80 s on an idle 2-core VM
 # (100 gave 6,000 in 118 s, too near the 170 s budget once the store's routes came).
 EXAMPLES = 60
+# A bound on a run, not a figure: beside the parallel suite a run took 173 s (80 s alone).
+RUN_LIMIT_S = 360
 SUMMARY = re.compile(r"(\d+) generated, (\d+) passed")
 TOKEN = "fuzz-token"
 
@@ -38,7 +40,9 @@ def _schemathesis(
     args += ["--generation-database", "none", "--report-dir", str(tmp)]
     for header in headers:
         args += ["--header", header]
-    done = subprocess.run(args, capture_output=True, text=True, timeout=170, cwd=tmp, check=False)
+    done = subprocess.run(
+        args, capture_output=True, text=True, timeout=RUN_LIMIT_S, cwd=tmp, check=False
+    )
     return done.returncode, done.stdout + done.stderr
 
 
@@ -47,6 +51,7 @@ def _schemathesis(
 LATCHING = ("POST /api/v1/estop", "POST /api/v1/sim/faults")
 
 
+@pytest.mark.timeout(RUN_LIMIT_S + 60)
 @pytest.mark.parametrize(
     ("token", "send_token", "exclude"),
     [(None, False, ()), (TOKEN, True, LATCHING), (TOKEN, False, ())],

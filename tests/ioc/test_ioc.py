@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -257,6 +258,46 @@ def test_stop_mid_move_stops_it_and_the_client_reports_it(
     values = dmov.close()
     transitions = [v for i, v in enumerate(values) if i and v != values[i - 1]]
     assert transitions == [0, 1], values  # one motion, braking included
+
+
+def test_a_stop_right_after_a_put_ends_that_move_though_the_loop_reads_both_in_one_tick(
+    ophyd_motors: dict[str, Any], console: Console, api: httpx.Client
+) -> None:
+    """An EPICS client's STOP 0.1 ms after its VAL put (the console's loop held meanwhile, so
+    that it reads both the move and the Stop at its next tick): the move ends stopped, the put
+    fails with an alarm, and the table stays where it was. (A trial the loop's watchdog cut
+    short, the hold being too long for it, is made again, never judged.)"""
+    from caproto.sync.client import write
+
+    m = ophyd_motors["x"]
+    for _ in range(5):
+        _at_rest(api)
+        before = _position(api)
+        diag = api.get("/axes/x/diagnostics").json()
+        pid, restarts = int(diag["loop_pid"]), diag["loop_restarts"]
+        moves_seen = sum(1 for e in console.audit() if e["command"] == "move")
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            status = m.set(470.0 if before < 240.0 else 10.0)
+            deadline = time.monotonic() + 5.0
+            while sum(1 for e in console.audit() if e["command"] == "move") == moves_seen:
+                assert time.monotonic() < deadline, "the console never got the move"
+                time.sleep(0.001)
+            write(f"{PREFIX}x.STOP", 1, notify=True, repeater=False)
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        with pytest.raises(Exception, match=r"(?i)fail|alarm"):
+            status.wait(10)
+        if api.get("/axes/x/diagnostics").json()["loop_restarts"] == restarts:
+            break
+    else:
+        raise AssertionError("the loop was replaced in every trial")
+    _move_count(api)  # the index has caught up
+    last = _moves(api)[-1]
+    assert last["status"] == "stopped", last
+    assert abs(_position(api) - before) < 0.5, "the move ran after the stop"
+    assert m.user_readback.alarm_severity > 0  # the stop shows on .RBV
+    _at_rest(api)
 
 
 def test_a_fault_mid_move_fails_the_plan_with_an_alarm(
