@@ -23,8 +23,13 @@ STUCK_TRAVEL_M = 5e-6  # a following-error fault after less travel than this: th
 # over and over is one. (With a fixed 0.2 s window a 100 ms horizon's pauses tripped it, and a
 # plan's first 15 ms follow the reference and then let the coil current fall to zero, so a
 # table the console does not see coasts to rest, backend.control.rough.BLIND_TRACK_TICKS.)
-STALE_DEPTH_TICKS = 3
-STALE_SHARE = 0.35
+# Predictions up to 8 ticks old are played well inside those 15 ms: on a 2-core VM an idle
+# console drove the emulator over TCP playing predictions over 3 ticks old 15-20 % of the
+# time (the emulator's replies: p99 3.5 ms), and 56-74 % with the console frozen 30 ms every
+# 150 ms, while every move settled: the rule of 3 ticks for 35 % faulted those moves. Replies
+# always 10 ms late (the loop closed too late to be stable) still fault within 0.25 s.
+STALE_DEPTH_TICKS = 8
+STALE_SHARE = 0.5
 STALE_WINDOW_S = 0.2
 STALE_WINDOWS_PER_HORIZON = 3.0
 # An exchange that brings several readings means the console was late; now and then is what the

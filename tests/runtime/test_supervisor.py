@@ -26,12 +26,12 @@ def _readings(depths: list[int]) -> list[StageReading]:
     ]
 
 
-def test_a_board_whose_replies_always_come_late_faults_within_a_tenth_of_a_second() -> None:
+def test_a_board_whose_replies_always_come_late_faults_within_0_15_s() -> None:
     config = ServoConfig.for_sensor(-10e-6, 490e-6)
     late = Supervisor(1e-3, 0.2)
     problems = [late.check_reading(r, config, active=True) for r in _readings([10] * 400)]
     first = next(k for k, p in enumerate(problems) if p is not None)
-    assert first < 100, first
+    assert first < 150, first
     assert "commands reach the board too late" in str(problems[first])
     # A short pause (20 ticks of predictions) is what the horizon is for.
     paused = Supervisor(1e-3, 0.2)
@@ -43,7 +43,7 @@ def test_one_pause_the_plan_covers_is_no_fault_at_any_horizon_but_steady_latenes
     """The stale-commands rule agrees with the horizon: one pause of nearly a whole horizon
     (the board played all but the last of its commands) passes, for the horizons a loop gets
     at real-time and at normal priority; a board whose every reply comes late still faults
-    within a few tenths of a second."""
+    within one window."""
     config = ServoConfig.for_sensor(-10e-6, 490e-6)
     for horizon in (50, 100, 200):
         paused = Supervisor(1e-3, horizon * 1e-3, horizon)
@@ -53,4 +53,4 @@ def test_one_pause_the_plan_covers_is_no_fault_at_any_horizon_but_steady_latenes
         late = Supervisor(1e-3, horizon * 1e-3, horizon)
         problems = [late.check_reading(r, config, active=True) for r in _readings([10] * 1000)]
         first = next(k for k, p in enumerate(problems) if p is not None)
-        assert first < 300, (horizon, first)
+        assert first < max(200, 3 * horizon), (horizon, first)  # within one window
