@@ -149,7 +149,16 @@ class TelemetryHub:
 
     def _run(self) -> None:
         next_seq = {axis: ring.next_seq for axis, ring in self.rings.items()}
-        while not self._stop.wait(PERIOD_S):
+        # On absolute deadlines: a wait of PERIOD_S after each pass ran slow by the pass's own
+        # time (28 messages a second, not 40, on a busy machine). Deadlines missed are skipped,
+        # not rushed: the next pass takes whatever samples came meanwhile.
+        due = time.monotonic()
+        while True:
+            due += PERIOD_S
+            now = time.monotonic()
+            due = max(due, now)
+            if self._stop.wait(due - now):
+                return
             messages = []
             for axis, ring in self.rings.items():
                 _, cols = ring.read(next_seq[axis], 4096)
