@@ -468,8 +468,10 @@ def format_table(r: dict[str, Any]) -> str:
         for miss in x.get("misses", []):
             why = f" ({miss['reason']})" if miss["reason"] else ""
             error, had = miss["final_error_nm"], miss["had_s"]
+            sent = miss["sent_s"]
             lines.append(
-                f"  not settled in 1.5 s, {axis}: sent at {miss['sent_s']:.2f} s, the next "
+                f"  not settled in 1.5 s, {axis}: sent at "
+                f"{'-' if sent is None else f'{sent:.2f}'} s, the next "
                 f"{'-' if had is None else f'{had:.2f}'} s later; {miss['start_um']} -> "
                 f"{miss['target_um']:.3f} um, {miss['status']}{why}, final error "
                 f"{'-' if error is None else f'{error:.1f}'} nm, {miss['pulses']} pulses"

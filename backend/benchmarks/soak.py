@@ -17,6 +17,7 @@ Then:
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import io
 import json
 import tempfile
@@ -136,7 +137,11 @@ def _killed_mid_move(data_dir: Path) -> dict[str, Any]:
     in motion with its run open (a move of a few hundred um is over in about 0.2 s, which is
     the recorder's period: killed that early, its run had not been written at all)."""
     console = Console(data_dir, "--no-viser")
-    with httpx.Client(base_url=f"{console.base_url}/api/v1", timeout=10.0) as http:
+    with (
+        contextlib.ExitStack() as cleanup,
+        httpx.Client(base_url=f"{console.base_url}/api/v1", timeout=10.0) as http,
+    ):
+        cleanup.callback(console.kill)  # whatever happens, no console is left running
         before = {r["run_id"] for r in _all(http, "/runs")}
         http.headers[LEASE_HEADER] = http.post("/lease").json()["lease_token"]
         move_id = http.post("/move", json={"target_um": 30.0}).json()["move_id"]
