@@ -242,9 +242,9 @@ class CommissionJob:
             profile.save(path)
             if kept:
                 source = f"profile {path} (commissioned model, {created})"
-                answer = axis.use_model(new_model, source)
+                answer = self._use_at_rest(new_model, source)
             else:
-                answer = axis.use_model(old_model, old_source)
+                answer = self._use_at_rest(old_model, old_source)
             if not answer.ok:
                 raise CommissioningStopped(f"the new model was not taken: {answer.reason}")
             self.profile_path, self.model, self.validation = str(path), profile.model, validation
@@ -267,6 +267,18 @@ class CommissionJob:
             self.message = message
             self.finished_wall = time.time()
             self.state = state
+
+    def _use_at_rest(self, model: NominalModel, source: str, timeout_s: float = 3.0) -> Any:
+        """The model, taken at rest: a table holding after its last validation move re-trims
+        in precision now and then (a creep of a count), and the servo refuses a new model
+        meanwhile ("only at rest"), so wait for rest and ask again, within timeout_s."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            answer = self.axis.use_model(model, source)
+            mode = self.axis.state().mode
+            if answer.ok or mode.latched or time.monotonic() > deadline:
+                return answer
+            time.sleep(0.02)
 
     def _restore(self, model: NominalModel, source: str) -> None:
         """The model the axis ran on, again (validation may have left the measured one)."""
