@@ -232,7 +232,7 @@ def test_a_target_outside_the_limits_raises_the_clients_limit_error_and_nothing_
 
 
 def test_stop_mid_move_stops_it_and_the_client_reports_it(
-    ophyd_motors: dict[str, Any], api: httpx.Client
+    ophyd_motors: dict[str, Any], console: Console, api: httpx.Client
 ) -> None:
     from caproto.sync.client import write
 
@@ -240,11 +240,17 @@ def test_stop_mid_move_stops_it_and_the_client_reports_it(
     _at_rest(api)
     target = 470.0 if _position(api) < 240.0 else 10.0
     dmov = _Monitor(f"{PREFIX}x.DMOV")
+    moves_seen = sum(1 for e in console.audit() if e["command"] == "move")
     status = m.set(target)
     deadline = time.monotonic() + 5.0
-    while api.get("/axes/x/state").json()["mode"] != "rough":
+    # The console took the move (its audit says so), and the table is on its way: the whole
+    # move, rough and precision, not only its first tenth of a second in rough.
+    while sum(1 for e in console.audit() if e["command"] == "move") == moves_seen:
+        assert time.monotonic() < deadline, "the console never got the move"
+        time.sleep(0.002)
+    while api.get("/axes/x/state").json()["mode"] not in ("rough", "precision"):
         assert time.monotonic() < deadline, "the move did not start"
-        time.sleep(0.005)
+        time.sleep(0.002)
     write(f"{PREFIX}x.STOP", 1, notify=True, repeater=False)
     with pytest.raises(Exception, match=r"(?i)fail|alarm"):
         status.wait(10)
