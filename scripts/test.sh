@@ -8,9 +8,9 @@
 # from the npm registry. Elsewhere it says which system packages are missing and how to get
 # them; the tests that need one then fail naming it.
 #
-# The suite runs in parallel: PIEZO_TEST_WORKERS processes (default 2; 1 runs it serially),
-# each taking one test file at a time, then the compose demo's test alone. Arguments go to
-# pytest instead (bash scripts/test.sh tests/sim).
+# The suite runs in PIEZO_TEST_WORKERS processes (default 1; more take a test file at a time,
+# longest first), then the compose demo's test alone. Arguments go to pytest instead
+# (bash scripts/test.sh tests/sim).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 started=$SECONDS
@@ -22,19 +22,22 @@ echo "== ruff format";       .venv/bin/ruff format --check .
 echo "== mypy";              .venv/bin/mypy
 echo "== import contracts";  .venv/bin/lint-imports
 echo "== page units";        node --test frontend/tests/
-workers=${PIEZO_TEST_WORKERS:-2}
+# One process by default: on a 2-core machine two workers took 16 minutes instead of about 18
+# (the suite is CPU-bound), and beside each other the tests of a board on its own clock were
+# starved into faults. A machine with more cores can set PIEZO_TEST_WORKERS.
+workers=${PIEZO_TEST_WORKERS:-1}
 parallel=()
 [ "$workers" -gt 1 ] && parallel=(-n "$workers" --dist loadfile)
 set +e
 if [ $# -gt 0 ]; then
-    echo "== pytest $* ($workers workers)"
+    echo "== pytest $* ($workers worker(s))"
     .venv/bin/python -m pytest "${parallel[@]}" "$@"
     status=$?
 else
     # The compose demo's test alone, after the rest: its containers' loops run at normal
     # priority (the container is refused SCHED_FIFO), and beside the parallel suite's own
     # consoles at real-time priority the machine paused them for over 200 ms.
-    echo "== pytest, all but the compose demo ($workers workers)"
+    echo "== pytest, all but the compose demo ($workers worker(s))"
     .venv/bin/python -m pytest "${parallel[@]}" -m "not docker"
     status=$?
     echo "== pytest, the compose demo alone"
