@@ -22,9 +22,9 @@ echo "== ruff format";       .venv/bin/ruff format --check .
 echo "== mypy";              .venv/bin/mypy
 echo "== import contracts";  .venv/bin/lint-imports
 echo "== page units";        node --test frontend/tests/
-# One process by default: on a 2-core machine two workers took 16 minutes instead of about 18
-# (the suite is CPU-bound), and beside each other the tests of a board on its own clock were
-# starved into faults. A machine with more cores can set PIEZO_TEST_WORKERS.
+# One process by default: on a 2-core machine two workers took the suite from 24 to 16 minutes,
+# but beside each other the tests of a board on its own clock were starved into faults (the
+# late-host test, commissioning over TCP). A machine with more cores can set PIEZO_TEST_WORKERS.
 workers=${PIEZO_TEST_WORKERS:-1}
 parallel=()
 [ "$workers" -gt 1 ] && parallel=(-n "$workers" --dist loadfile)
