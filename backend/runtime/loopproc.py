@@ -264,8 +264,6 @@ class LoopProcess:
             return self._ended(proc)
         beat = self.shared.heartbeat()
         if beat > 0.0 and now - beat > self.hang_s:
-            if proc is not None and _ending(proc.pid):  # it began to exit meanwhile
-                return self._ended(proc)
             return (
                 f"control loop stopped ticking: no exchange for {(now - beat) * 1e3:.0f} ms "
                 f"(limit {self.hang_s * 1e3:g} ms)"
