@@ -84,11 +84,16 @@ class Trace:
     position_m: list[float] = field(default_factory=list)
     current_a: list[float] = field(default_factory=list)
     vcm_v: list[float] = field(default_factory=list)
+    # What the amplifier output when the reading was taken, as the stage reports it: the
+    # drive of the tick before, whenever it really arrived (a board on its own clock plays its
+    # plan's prediction for a tick whose command came late).
+    applied_v: list[float] = field(default_factory=list)
 
     def add(self, reading: Any, vcm_v: float) -> None:
         self.position_m.append(float(reading.position_m))
         self.current_a.append(float(reading.coil_current_a))
         self.vcm_v.append(vcm_v)
+        self.applied_v.append(float(reading.vcm_voltage_v))
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return np.array(self.position_m), np.array(self.current_a), np.array(self.vcm_v)
@@ -266,13 +271,23 @@ def fit_coil(trace: Trace, offset_a: float, dt_s: float) -> dict[str, Measured]:
             f"coil: the table slid ({float(np.max(speed)) * 1e3:.2f} mm/s) during the coil "
             "steps, under half the thrust it broke away at: the friction is not steady"
         )
-    # A board applies a drive a tick or two after the reading it was decided on (its plan's
-    # transport): the voltage is aligned with the current at the delay that fits best. Fitted
-    # at no delay, a board's coil read 5.4 ohm and 135 mH for 3.66 ohm and 94 mH.
+    # The voltage the amplifier reported, where the stage reports one: a board on its own clock
+    # plays a late command's prediction for as long as the host is late, so the steps' edges
+    # came a varying number of ticks after their commands (under load, commissioning over TCP
+    # fitted 13.6 ohm for 3.66 from the commands). Else the commands, a fixed delay after.
+    applied = np.array(trace.applied_v)
+    if applied.size == v.size and np.all(np.isfinite(applied)) and np.any(applied != 0.0):
+        v = applied
+    # A drive reaches the coil some ticks after the reading it was decided on (the plan's
+    # transport; a reported voltage comes with the reading after the tick it drove, delay -1):
+    # the voltage is aligned with the current at the delay that fits best. Fitted at no delay,
+    # a board's coil read 5.4 ohm and 135 mH for 3.66 ohm and 94 mH.
     best: tuple[float, int, np.ndarray, np.ndarray, np.ndarray] | None = None
-    for delay in range(MAX_DRIVE_DELAY_TICKS + 1):
-        a_mat = np.column_stack([i[delay:-1], v[: v.size - 1 - delay]])
-        y = i[delay + 1 :]
+    for delay in range(-1, MAX_DRIVE_DELAY_TICKS + 1):
+        # I[k+1] = a I[k] + b V[k - delay], for every k both sides have
+        ks = np.arange(max(delay, 0), min(i.size - 1, v.size + delay))
+        a_mat = np.column_stack([i[ks], v[ks - delay]])
+        y = i[ks + 1]
         coef, _res, rank, _ = np.linalg.lstsq(a_mat, y, rcond=None)
         resid = y - a_mat @ coef
         if rank == 2 and (best is None or float(np.var(resid)) < best[0]):

@@ -444,3 +444,25 @@ def test_on_a_board_a_late_host_and_a_console_restarted_still_fire_and_measure_e
     fit = cm.fit_coil(coil["trace"], 0.0, 1e-3)
     assert fit["coil_resistance_ohm"].value == pytest.approx(3.657, rel=0.05), fit
     assert fit["coil_inductance_h"].value == pytest.approx(0.094, rel=0.08), fit
+
+
+def test_on_a_board_a_host_late_at_random_still_fits_the_coil_from_what_the_amplifier_gave() -> (
+    None
+):
+    """The host late for 1-6 ms at random, a few times a step: the board played each step's
+    edge some ticks after its command, never the same number twice, and a fit from the
+    commands saw another coil (13.6 ohm for 3.66, seen commissioning over TCP with two CPU
+    hogs). The fit takes the voltage the board reports it gave."""
+    rng = np.random.default_rng(7)
+    late_ticks = {
+        int(t) + d
+        for t in rng.choice(2000, size=150, replace=False)
+        for d in range(int(rng.integers(1, 7)))
+    }
+    run = BoardRun(start_m=200e-6, seed=3, late=lambda tick: tick in late_ticks)
+    run.ticks(300)
+    coil = _run_experiment(run, "coil", (0.5,))
+    fit = cm.fit_coil(coil["trace"], 0.0, 1e-3)
+    assert fit["coil_resistance_ohm"].value == pytest.approx(3.657, rel=0.05), fit
+    assert fit["coil_inductance_h"].value == pytest.approx(0.094, rel=0.08), fit
+    assert fit["coil_resistance_ohm"].uncertainty <= 0.1 * fit["coil_resistance_ohm"].value, fit
