@@ -124,6 +124,9 @@ class TelemetryHub:
     def __init__(self, rings: Mapping[str, TelemetryRing]) -> None:
         self.rings = dict(rings)
         self.subscribers: set[Subscriber] = set()
+        # Subscribers per axis: an axis nobody watches is skipped, not encoded (a thousand
+        # samples a second each, the publisher's whole cost at rest).
+        self._watchers = dict.fromkeys(self.rings, 0)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="telemetry-publisher", daemon=True)
@@ -142,10 +145,13 @@ class TelemetryHub:
     ) -> Subscriber:
         sub = Subscriber(axis=axis, acking=acking, wake=wake or asyncio.Event())
         self.subscribers.add(sub)
+        self._watchers[axis] = self._watchers.get(axis, 0) + 1
         return sub
 
     def unsubscribe(self, sub: Subscriber) -> None:
-        self.subscribers.discard(sub)
+        if sub in self.subscribers:
+            self.subscribers.discard(sub)
+            self._watchers[sub.axis] -= 1
 
     def _run(self) -> None:
         next_seq = {axis: ring.next_seq for axis, ring in self.rings.items()}
@@ -161,6 +167,9 @@ class TelemetryHub:
                 return
             messages = []
             for axis, ring in self.rings.items():
+                if not self._watchers.get(axis):
+                    next_seq[axis] = ring.next_seq  # a subscriber starts from its arrival
+                    continue
                 _, cols = ring.read(next_seq[axis], 4096)
                 n = len(cols["seq"])
                 if n == 0:
