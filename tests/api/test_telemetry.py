@@ -126,9 +126,12 @@ def test_a_slow_reader_that_acknowledges_gets_fresh_samples_and_counts_of_the_re
         last = json.loads(ws.recv(timeout=5.0))["samples"][-1]["seq"]
         for pause_s, expect_dropped in ((0.3, False), (0.6, False), (3.5, True), (0.3, False)):
             time.sleep(pause_s)  # slow work, while telemetry comes
+            # The stage's time when the acknowledgement left: the message it asks for is made
+            # after that (read after the message, the time also held this client's parsing of
+            # up to 2,000 samples, over 0.15 s beside the suite).
+            acked_s = get_state(api)["time_s"]
             ws.send(json.dumps({"ack": last}))
             message = json.loads(ws.recv(timeout=5.0))
-            now_s = get_state(api)["time_s"]
             samples = message["samples"]
             seqs = [s["seq"] for s in samples]
             dropped = message.get("dropped", 0)
@@ -136,7 +139,7 @@ def test_a_slow_reader_that_acknowledges_gets_fresh_samples_and_counts_of_the_re
             assert seqs[0] == last + 1 + dropped, (last, dropped, seqs[0])
             assert (dropped > 0) == expect_dropped, (pause_s, dropped)
             assert len(samples) <= 2100  # 2 s at 1 kHz, and one publication
-            assert now_s - samples[-1]["t_s"] < 0.15, "a stale sample after an acknowledgement"
+            assert acked_s - samples[-1]["t_s"] < 0.15, "a stale sample after an acknowledgement"
             last = seqs[-1]
         clients = api.get("/telemetry/clients").json()["clients"]
         assert [c["acknowledging"] for c in clients] == [True]
