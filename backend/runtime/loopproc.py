@@ -32,13 +32,18 @@ from backend.runtime.worker import Failed, LoopSpec, Ready, main
 
 # A loop is hung when its stage can no longer go on without it. A board on its own clock plays
 # the plan it was sent: the loop is hung when that plan would run out (the board then zeroes its
-# drives by itself), never sooner, at whatever priority the loop got. A stage that waits for the
-# loop (the simulator, a lockstep board) goes on only when the loop does: a busy host's pause
-# costs nothing there, and the loop is hung after UNTIMED_HANG_S, the wire protocol's heartbeat
-# watchdog (a lockstep board zeroes its drives after as long a silence). A fixed 50 ms limit
-# replaced a loop that the compose demo's busy host paused for 87 ms while its board still had
-# 13 ms of a 100 ms plan to play.
+# drives by itself), never sooner, at whatever priority the loop got. A lockstep board goes on
+# only when the loop does, and zeroes its drives after the wire protocol's heartbeat watchdog,
+# UNTIMED_HANG_S: the loop is hung then. A fixed 50 ms limit replaced a loop that the compose
+# demo's busy host paused for 87 ms while its board still had 13 ms of a 100 ms plan to play.
 UNTIMED_HANG_S = 0.25
+# The simulator moves only when its loop ticks: a pause moves nothing, so a silent loop is hung
+# only if it is stopped (SIGSTOP, a debugger) or busy without ticking (a hung integrator) after
+# UNTIMED_HANG_S; one the machine did not run (runnable, or waiting) is given SIM_HANG_S. Beside
+# the parallel suite a simulator's loop went 939 ms without a tick and was replaced, faulting
+# the stage of a busy machine for nothing.
+SIM_HANG_S = 3.0
+SPINNING_CPU_SHARE = 0.5  # silent, yet on the CPU this much of the time: busy, not ticking
 ESTOP_ACK_S = 0.05  # an e-stop the loop has not taken within this is forced
 WATCH_S = 0.005
 START_TIMEOUT_S = 60.0
@@ -46,20 +51,27 @@ _CTX = mp.get_context("spawn")
 
 
 _PF_EXITING = 0x4  # /proc/PID/stat's flags: the process has begun to exit
+_CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
+
+
+def _stat(pid: int | None) -> tuple[str, int, float] | None:
+    """A process's state letter, flags and CPU time (s) from /proc/PID/stat; None if gone."""
+    if pid is None:
+        return None
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(") ", 1)[1].split()
+        return fields[0], int(fields[6]), (int(fields[11]) + int(fields[12])) / _CLOCK_TICKS
+    except (OSError, IndexError, ValueError):
+        return None
 
 
 def _ending(pid: int | None) -> bool:
     """The process is ending (killed, exiting, a zombie), though not yet reaped. Tearing down
     a process with locked memory takes tens of milliseconds, in which it neither ticks nor is
     a zombie yet: its flags say it is exiting (a SIGKILLed loop read as hung without this)."""
-    if pid is None:
-        return False
-    try:
-        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
-            fields = f.read().rsplit(") ", 1)[1].split()
-        return fields[0] in ("Z", "X") or bool(int(fields[6]) & _PF_EXITING)
-    except (OSError, IndexError, ValueError):
-        return False
+    stat = _stat(pid)
+    return stat is not None and (stat[0] in ("Z", "X") or bool(stat[1] & _PF_EXITING))
 
 
 def hang_limit_s(ready: Ready) -> float:
@@ -68,6 +80,11 @@ def hang_limit_s(ready: Ready) -> float:
     if ready.board_realtime:
         return ready.horizon_ticks * TICK_S
     return UNTIMED_HANG_S
+
+
+def waits_for_loop(ready: Ready) -> bool:
+    """The simulator: its time goes on only when the loop ticks."""
+    return ready.stage_url == "sim"
 
 
 class LoopStartError(RuntimeError):
@@ -142,6 +159,9 @@ class LoopProcess:
         self.lost: str | None = None  # the latest cause the watchdog acted on
         self.restarts = 0
         self.hang_s = UNTIMED_HANG_S  # the running loop's (hang_limit_s), once it is ready
+        # The heartbeat a silence began after, and (when, CPU time) of the loop as it began.
+        self._silent_since = 0.0
+        self._silent_cpu: tuple[float, float] | None = None
         self._threads: list[threading.Thread] = []
 
     # --- life ----------------------------------------------------------------------------------
@@ -263,10 +283,16 @@ class LoopProcess:
         if proc is not None and (not proc.is_alive() or _ending(proc.pid)):
             return self._ended(proc)
         beat = self.shared.heartbeat()
-        if beat > 0.0 and now - beat > self.hang_s:
+        if beat != self._silent_since:
+            self._silent_since, self._silent_cpu = beat, None
+        silence = now - beat
+        if beat > 0.0 and silence > self.hang_s / 2 and self._silent_cpu is None:
+            stat = _stat(proc.pid if proc is not None else None)
+            self._silent_cpu = (now, stat[2]) if stat is not None else (now, 0.0)
+        if beat > 0.0 and silence > self.hang_s and not self._only_unscheduled(now, silence):
             return (
-                f"control loop stopped ticking: no exchange for {(now - beat) * 1e3:.0f} ms "
-                f"(limit {self.hang_s * 1e3:g} ms)"
+                f"control loop stopped ticking: no exchange for {silence * 1e3:.0f} ms "
+                f"(limit {self._limit_s(now, silence) * 1e3:g} ms)"
             )
         due = self._estop_due
         if due is not None:
@@ -276,6 +302,28 @@ class LoopProcess:
             elif now > due:
                 return f"e-stop: the control loop did not take it within {ESTOP_ACK_S * 1e3:g} ms"
         return None
+
+    def _only_unscheduled(self, now: float, silence: float) -> bool:
+        """A simulator's loop silent for under SIM_HANG_S that is neither stopped nor busy: the
+        machine did not run it (or it waits), and its stage waits with it."""
+        ready, proc = self.ready, self._proc
+        if ready is None or proc is None or not waits_for_loop(ready) or silence > SIM_HANG_S:
+            return False
+        stat = _stat(proc.pid)
+        if stat is None or stat[0] in ("T", "t"):
+            return False
+        since = self._silent_cpu
+        if since is not None and now - since[0] >= self.hang_s / 2:
+            share = (stat[2] - since[1]) / (now - since[0])
+            if share >= SPINNING_CPU_SHARE:
+                return False
+        return True
+
+    def _limit_s(self, now: float, silence: float) -> float:
+        ready = self.ready
+        if ready is not None and waits_for_loop(ready) and silence > SIM_HANG_S:
+            return SIM_HANG_S
+        return self.hang_s
 
     @staticmethod
     def _ended(proc: Any) -> str:

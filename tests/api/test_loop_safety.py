@@ -11,6 +11,8 @@ import math
 import os
 import re
 import signal
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -124,6 +126,61 @@ def test_a_hung_loop_is_seen_within_a_fraction_of_a_second_and_replaced_latched(
         assert get_state(client)["mode"] == "fault"
         assert client.post("/reset").status_code == 202
         move_and_settle(client, target_um=160.0)
+
+
+# A spinner above the loop's real-time priority, on the loop's one CPU: the loop is runnable
+# and the machine does not run it, as on a host too busy for it.
+_STARVE = """
+import os, sys, time
+os.sched_setaffinity(0, {int(sys.argv[1])})
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(os.sched_get_priority_max(os.SCHED_FIFO)))
+print("spinning", flush=True)
+end = time.monotonic() + float(sys.argv[2])
+while time.monotonic() < end:
+    pass
+"""
+
+
+def _starve(pid: int, seconds: float) -> None:
+    """Run nothing but a spinner on the loop's CPU for `seconds` (the loop pinned to it)."""
+    cpu = max(os.sched_getaffinity(0))
+    os.sched_setaffinity(pid, {cpu})
+    done = subprocess.run(
+        [sys.executable, "-c", _STARVE, str(cpu), str(seconds)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=False,
+    )
+    assert done.returncode == 0 and "spinning" in done.stdout, done.stderr
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs a CPU besides the loop's")
+def test_a_simulators_loop_the_machine_does_not_run_for_a_second_is_no_fault(
+    server: Server,
+) -> None:
+    """The simulated table moves only when its loop ticks: a loop the machine leaves runnable
+    for 0.9 s (beside the parallel suite one went 939 ms without a tick) is not hung. No fault,
+    no new loop process, and the next move settles."""
+    with server.client() as client:
+        move_and_settle(client, target_um=150.0)
+        pid = _loop_pid(client)
+        before = get_state(client)["time_s"]
+        started = time.monotonic()
+        _starve(pid, 0.9)
+        wall_s = time.monotonic() - started
+        state = get_state(client)
+        # The stage's clock stood still for most of it: the loop really did not tick.
+        assert state["time_s"] - before < wall_s - 0.6, (state["time_s"] - before, wall_s)
+        # Ticking again: a watchdog that judged the silence after it ended is seen too.
+        state = wait_for_state(
+            client, lambda s: s["time_s"] > state["time_s"] + 0.1, 5.0, "ticking again"
+        )
+        assert state["mode"] in ("holding", "idle"), state
+        diag = client.get("/diagnostics").json()
+        assert diag["loop_pid"] == pid and diag["loop_restarts"] == 0, diag
+        record = move_and_settle(client, target_um=160.0)
+        assert abs(record["metrics"]["final_error_nm"]) <= 10.0 + 1e-6
 
 
 def test_estop_works_when_the_loop_is_hung(server: Server) -> None:
