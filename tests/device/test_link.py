@@ -55,7 +55,9 @@ def test_corrupted_replies_are_rejected_by_crc_counted_and_resent_without_a_doub
         reading = drive(stage, 0.0, 200)
         stats = stage.link_stats()
         assert stats["crc_errors"] >= 45  # every 4th reply
-        assert stats["retries"] == stats["crc_errors"] == stats["missed"]
+        # Every reply refused was resent for. A good reply later than the 50 ms timeout (a
+        # busy machine) is missed and resent too, without a CRC error: == failed then.
+        assert stats["retries"] == stats["missed"] >= stats["crc_errors"]
         assert reading.time_s == pytest.approx(0.2, abs=1e-9)  # the repeats did not step
         assert reading.faults == StageFault.NONE
     finally:
@@ -219,6 +221,7 @@ def test_an_old_console_is_told_the_versions_and_a_new_one_names_an_old_board(
     thread.join(5.0)
 
 
+@pytest.mark.solo
 def test_a_realtime_board_keeps_its_own_clock_and_sends_every_reading_it_took(
     start_emulator: Callable[..., Emulator],
 ) -> None:
@@ -268,6 +271,7 @@ def test_a_console_that_vanishes_mid_conversation_leaves_the_board_serving(
         assert state.status == 0
 
 
+@pytest.mark.solo
 def test_a_console_without_real_time_priority_plans_further_ahead(
     start_emulator: Callable[..., Emulator], console: Callable[..., Console]
 ) -> None:
