@@ -106,12 +106,10 @@ def layout(page: Page) -> dict[str, object]:
 # --- 1: layout -----------------------------------------------------------------------------
 @pytest.mark.parametrize("axes", [1, 3])
 def test_the_layout_fits_each_screen_with_readable_plots(
-    axes: int,
-    server: Server,
-    three_axes: Server,
-    consoles: Callable[..., Console],
+    axes: int, request: pytest.FixtureRequest, consoles: Callable[..., Console]
 ) -> None:
-    target = server if axes == 1 else three_axes
+    # The console this case needs, only that one (a 3-axis console is three loop processes).
+    target: Server = request.getfixturevalue("server" if axes == 1 else "three_axes")
     c = consoles(target, f"layout-{axes}-axes")
     expect(c.page.get_by_test_id("axis-card")).to_have_count(axes)
     names = c.page.eval_on_selector_all(
