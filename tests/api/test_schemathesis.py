@@ -20,9 +20,10 @@ from tests.api.conftest import Server, get_state
 
 CONFIG = Path(__file__).with_name("schemathesis.toml")
 SEED = 20261215
-# Per operation and phase. With the token: about 4,300 requests in 80 s on an idle 2-core VM
-# (100 gave 6,000 in 118 s, too near the 170 s budget once the store's routes came).
-EXAMPLES = 60
+# Per operation, in the fuzzing and stateful phases (the coverage phase's cases come from the
+# schema alone: about 1,700 in 11 s). With the token on an idle 2-core VM: 20 gave 2,741
+# requests in 28 s, 60 gave 4,589 in 50 s; the 20 slowest of the suite were these three.
+EXAMPLES = 20
 # A bound on a run, not a figure: beside the parallel suite a run took 173 s (80 s alone).
 RUN_LIMIT_S = 360
 SUMMARY = re.compile(r"(\d+) generated, (\d+) passed")
