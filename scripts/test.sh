@@ -8,9 +8,10 @@
 # from the npm registry. Elsewhere it says which system packages are missing and how to get
 # them; the tests that need one then fail naming it.
 #
-# The suite runs in PIEZO_TEST_WORKERS processes (default 1; more take a test file at a time,
-# longest first), then the compose demo's test alone. Arguments go to pytest instead
-# (bash scripts/test.sh tests/sim).
+# The suite runs in PIEZO_TEST_WORKERS processes (default: one per core; each takes the next
+# test from its share, longest files first, and from the other's when done), then the tests of
+# a board on its own clock one at a time (marked solo), then the compose demo's test alone.
+# Arguments go to pytest instead, in the same workers (bash scripts/test.sh tests/sim).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 started=$SECONDS
@@ -22,31 +23,41 @@ echo "== ruff format";       .venv/bin/ruff format --check .
 echo "== mypy";              .venv/bin/mypy
 echo "== import contracts";  .venv/bin/lint-imports
 echo "== page units";        node --test frontend/tests/
-# One process by default: on a 2-core machine two workers took the suite from 24 to 16 minutes,
-# but beside each other the tests of a board on its own clock were starved into faults (the
-# late-host test, commissioning over TCP). A machine with more cores can set PIEZO_TEST_WORKERS.
-workers=${PIEZO_TEST_WORKERS:-1}
+tests_started=$SECONDS
+workers=${PIEZO_TEST_WORKERS:-$(nproc)}
 parallel=()
-[ "$workers" -gt 1 ] && parallel=(-n "$workers" --dist loadfile)
+[ "$workers" -gt 1 ] && parallel=(-n "$workers" --dist worksteal)
 set +e
 if [ $# -gt 0 ]; then
     echo "== pytest $* ($workers worker(s))"
     .venv/bin/python -m pytest "${parallel[@]}" "$@"
     status=$?
 else
+    echo "== pytest, all but the solo and compose tests ($workers worker(s))"
+    phase=$SECONDS
+    .venv/bin/python -m pytest "${parallel[@]}" -m "not docker and not solo"
+    status=$?
+    echo "== took $((SECONDS - phase)) s"; phase=$SECONDS
+    # A board on its own clock judges the host by its lateness: beside the parallel suite's
+    # consoles and browsers (more than two CPU hogs' worth) the loop's lateness is the other
+    # workers', not what a user's machine gives it. These run one at a time.
+    echo "== pytest, the tests of a board on its own clock, one at a time"
+    .venv/bin/python -m pytest -m solo -p no:cacheprovider
+    solo_status=$?
+    echo "== took $((SECONDS - phase)) s"; phase=$SECONDS
     # The compose demo's test alone, after the rest: its containers' loops run at normal
     # priority (the container is refused SCHED_FIFO), and beside the parallel suite's own
     # consoles at real-time priority the machine paused them for over 200 ms.
-    echo "== pytest, all but the compose demo ($workers worker(s))"
-    .venv/bin/python -m pytest "${parallel[@]}" -m "not docker"
-    status=$?
     echo "== pytest, the compose demo alone"
     .venv/bin/python -m pytest -m docker -p no:cacheprovider
     docker_status=$?
-    [ "$status" -eq 0 ] && status=$docker_status
+    echo "== took $((SECONDS - phase)) s"
+    for s in $solo_status $docker_status; do
+        [ "$status" -eq 0 ] && status=$s
+    done
 fi
 set -e
-echo "== suite and set-up took $((SECONDS - started)) s"
+echo "== the tests took $((SECONDS - tests_started)) s; with set-up and checks $((SECONDS - started)) s"
 if [ "$status" -eq 5 ]; then
     echo "pytest collected no tests: failing, a run without tests proves nothing" >&2
     exit 1

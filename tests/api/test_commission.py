@@ -238,6 +238,7 @@ def test_while_commissioning_runs_a_move_is_refused_and_cancel_ends_it_at_once(
         move_and_settle(api, target_um=200.0)
 
 
+@pytest.mark.solo
 def test_commissioning_a_board_on_its_own_clock_over_tcp_ends_done(
     start_emulator: Callable[..., Emulator],
     start_server: Callable[..., Server],

@@ -103,6 +103,7 @@ def test_bench_server_drives_every_axis_with_moves_the_console_accepts() -> None
         assert per["ticks"] > 4000 and per["samples_lost_per_client"] == [0, 0], (axis, per)
 
 
+@pytest.mark.solo
 def test_bench_realtime_moves_a_board_on_its_own_clock_and_shows_the_stall() -> None:
     realtime = ("bench", "realtime", "--minutes", "0.1", "--hogs", "0", "--clients", "2")
     done = run(*realtime, "--lockstep-moves", "2", "--json", timeout_s=300)

@@ -120,6 +120,7 @@ def test_the_console_reconnects_when_the_emulator_restarts(
     c.settle(50e-6)
 
 
+@pytest.mark.solo
 def test_a_realtime_board_whose_replies_always_come_late_faults_before_the_loop_runs_away(
     start_emulator: Callable[..., Emulator], console: Callable[..., Console]
 ) -> None:
@@ -140,6 +141,7 @@ def test_a_realtime_board_whose_replies_always_come_late_faults_before_the_loop_
     assert cols["t_s"][moving][-1] - cols["t_s"][0] < 0.5  # caught within half a second
 
 
+@pytest.mark.solo
 def test_a_realtime_board_plays_the_plan_through_a_late_host_and_the_moves_settle(
     start_emulator: Callable[..., Emulator], console: Callable[..., Console]
 ) -> None:
