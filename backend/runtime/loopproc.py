@@ -46,6 +46,9 @@ SIM_HANG_S = 3.0
 SPINNING_CPU_SHARE = 0.5  # silent, yet on the CPU this much of the time: busy, not ticking
 ESTOP_ACK_S = 0.05  # an e-stop the loop has not taken within this is forced
 WATCH_S = 0.005
+# A heartbeat this recent needs no look at the process: the watchdog's pass at rest is a read
+# of shared memory, not of /proc (that was 4.5 % of a core for each idle axis).
+FRESH_S = 0.02
 START_TIMEOUT_S = 60.0
 _CTX = mp.get_context("spawn")
 
@@ -102,6 +105,7 @@ class _Sender:
         os.set_blocking(self._fd, False)
         self._lock = threading.Lock()
         self._backlog = bytearray()
+        self.waiting = threading.Event()  # set while a backlog waits for the flusher
 
     def send(self, command: object) -> None:
         data = pickle.dumps(command, protocol=pickle.HIGHEST_PROTOCOL)
@@ -109,11 +113,15 @@ class _Sender:
             self._backlog += struct.pack("!i", len(data))
             self._backlog += data
             self._write()
+            if self._backlog:
+                self.waiting.set()
 
     def flush(self) -> bool:
         """Write what waits; True if anything still waits."""
         with self._lock:
             self._write()
+            if not self._backlog:
+                self.waiting.clear()
             return bool(self._backlog)
 
     def _write(self) -> None:
@@ -239,11 +247,16 @@ class LoopProcess:
         self.shared.ring_stop()
 
     def _flush_loop(self) -> None:
-        """Whatever did not fit in the pipe at once, written as the loop drains it."""
+        """Whatever did not fit in the pipe at once, written as the loop drains it (every ms
+        while some waits; asleep while none does)."""
         while not self._closing:
             sender = self._commands
-            waiting = sender.flush() if sender is not None else False
-            time.sleep(0.001 if waiting else 0.005)
+            if sender is None:
+                time.sleep(0.005)
+            elif sender.flush():
+                time.sleep(0.001)
+            else:
+                sender.waiting.wait(0.1)  # a new sender after a restart: seen within 0.1 s
 
     def _pump(self, conn: Connection) -> None:
         while True:
@@ -280,9 +293,11 @@ class LoopProcess:
 
     def _verdict(self, now: float) -> str | None:
         proc = self._proc
+        beat = self.shared.heartbeat()
+        if beat > 0.0 and now - beat < FRESH_S and self._estop_due is None:
+            return None  # ticking: nothing to look at (a dead process stops ticking first)
         if proc is not None and (not proc.is_alive() or _ending(proc.pid)):
             return self._ended(proc)
-        beat = self.shared.heartbeat()
         if beat != self._silent_since:
             self._silent_since, self._silent_cpu = beat, None
         silence = now - beat
