@@ -9,8 +9,8 @@
 # them; the tests that need one then fail naming it.
 #
 # The suite runs in PIEZO_TEST_WORKERS processes (default: one per core; each takes the next
-# test from its share, longest files first, and from the other's when done), then the tests of
-# a board on its own clock one at a time (marked solo), then the compose demo's test alone.
+# test from its share, longest files first, and from the other's when done), then the tests
+# marked solo one at a time (a board on its own clock), then the compose demo's test alone.
 # Arguments go to pytest instead, in the same workers (bash scripts/test.sh tests/sim).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -38,10 +38,10 @@ else
     .venv/bin/python -m pytest "${parallel[@]}" -m "not docker and not solo"
     status=$?
     echo "== took $((SECONDS - phase)) s"; phase=$SECONDS
-    # A board on its own clock judges the host by its lateness: beside the parallel suite's
-    # consoles and browsers (more than two CPU hogs' worth) the loop's lateness is the other
-    # workers', not what a user's machine gives it. These run one at a time.
-    echo "== pytest, the tests of a board on its own clock, one at a time"
+    # Tests that judge the host by its lateness (a board on its own clock) or take a CPU from
+    # everything else (a loop starved on purpose): beside the parallel suite's consoles and
+    # browsers (more than two CPU hogs' worth) the lateness would be the other workers'.
+    echo "== pytest, the solo tests, one at a time"
     .venv/bin/python -m pytest -m solo -p no:cacheprovider
     solo_status=$?
     echo "== took $((SECONDS - phase)) s"; phase=$SECONDS

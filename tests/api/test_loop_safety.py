@@ -155,6 +155,7 @@ def _starve(pid: int, seconds: float) -> None:
     assert done.returncode == 0 and "spinning" in done.stdout, done.stderr
 
 
+@pytest.mark.solo  # its spinner takes a whole CPU from everything else for 0.9 s
 @pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs a CPU besides the loop's")
 def test_a_simulators_loop_the_machine_does_not_run_for_a_second_is_no_fault(
     server: Server,
