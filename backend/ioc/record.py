@@ -24,6 +24,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
+import time
 from typing import TYPE_CHECKING, Any
 
 from caproto import AlarmSeverity, AlarmStatus, ChannelAlarm, ChannelType, SkipWrite
@@ -109,6 +110,7 @@ class AxisRecord(PVGroup):
         self.move_id: str | None = None
         self.done = asyncio.Event()
         self.done.set()
+        self.ended_at = -math.inf  # monotonic: when a move of ours last ended
         self.outcome: str | None = None  # None: settled; else why the move did not
         self.outcome_severity = AlarmSeverity.NO_ALARM
         self.external = False  # moving on another client's command
@@ -205,8 +207,13 @@ class AxisRecord(PVGroup):
             await m.write_metadata(lower_ctrl_limit=ulo, upper_ctrl_limit=uhi)
             await f.dial_desired_value.write_metadata(lower_ctrl_limit=lo, upper_ctrl_limit=hi)
 
-    async def apply_state(self, state: dict[str, Any]) -> None:
-        """The console's view of the axis, polled: mode, error, fault, pulses, limit flags."""
+    async def apply_state(self, state: dict[str, Any], asked_at: float | None = None) -> None:
+        """The console's view of the axis, polled: mode, error, fault, pulses, limit flags.
+        `asked_at` (monotonic): when the poll was sent. A poll sent before a move of ours ended
+        saw that move: its "rough" is no motion of another client's (on a busy host one came
+        back after the stop had ended the move, and DMOV toggled twice)."""
+        if asked_at is not None and asked_at < self.ended_at:
+            return
         mode = str(state.get("mode", "unknown"))
         if mode != self.mode.value:
             await self.mode.write(mode, verify_value=False)
@@ -426,6 +433,7 @@ class AxisRecord(PVGroup):
         self.outcome, self.outcome_severity = outcome, severity
         self.settled_hold = True
         self.pending = False
+        self.ended_at = time.monotonic()
         f = self.f
         await f.motor_is_moving.write(0, verify_value=False)
         await f.done_moving_to_value.write(1, verify_value=False)

@@ -24,6 +24,7 @@ import contextlib
 import logging
 import os
 import socket
+import time
 from typing import Any
 
 from caproto import AccessRights, AlarmSeverity, AlarmStatus
@@ -140,6 +141,7 @@ async def poll_state(link: ConsoleLink) -> None:
 
 
 async def _poll_once(link: ConsoleLink) -> None:
+    asked_at = time.monotonic()
     try:
         infos = await link.client.axes()
     except ConsoleError as exc:
@@ -153,7 +155,7 @@ async def _poll_once(link: ConsoleLink) -> None:
         record = link.axes.get(info["name"])
         if record is not None:
             await record.apply_config(info["config"])
-            await record.apply_state(info["state"])
+            await record.apply_state(info["state"], asked_at)
 
 
 async def follow_telemetry(link: ConsoleLink) -> None:
