@@ -14,3 +14,7 @@ if command -v npm >/dev/null 2>&1; then
 else
     echo "setup: npm not found: the browser console at / will report itself not installed" >&2
 fi
+# The simulator's integrator, compiled once into sim/__pycache__ (numba's cache, 4 s): every
+# console and test process after this loads it in a fraction of a second, instead of the first
+# ones compiling it side by side.
+.venv/bin/python -m backend.cli scenario paper >/dev/null
