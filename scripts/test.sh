@@ -38,9 +38,9 @@ else
     .venv/bin/python -m pytest "${parallel[@]}" -m "not docker and not solo"
     status=$?
     echo "== took $((SECONDS - phase)) s"; phase=$SECONDS
-    # Tests that judge the host by its lateness (a board on its own clock) or take a CPU from
-    # everything else (a loop starved on purpose): beside the parallel suite's consoles and
-    # browsers (more than two CPU hogs' worth) the lateness would be the other workers'.
+    # Tests that judge the host by its lateness (a board on its own clock): beside the
+    # parallel suite's consoles and browsers (more than two CPU hogs' worth) the lateness
+    # would be the other workers'.
     echo "== pytest, the solo tests, one at a time"
     .venv/bin/python -m pytest -m solo -p no:cacheprovider
     solo_status=$?

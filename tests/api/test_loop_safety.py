@@ -11,10 +11,8 @@ import math
 import os
 import re
 import signal
-import subprocess
-import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -128,51 +126,47 @@ def test_a_hung_loop_is_seen_within_a_fraction_of_a_second_and_replaced_latched(
         move_and_settle(client, target_um=160.0)
 
 
-# A spinner above the loop's real-time priority, on the loop's one CPU: the loop is runnable
-# and the machine does not run it, as on a host too busy for it.
-_STARVE = """
-import os, sys, time
-os.sched_setaffinity(0, {int(sys.argv[1])})
-os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(os.sched_get_priority_max(os.SCHED_FIFO)))
-print("spinning", flush=True)
-end = time.monotonic() + float(sys.argv[2])
-while time.monotonic() < end:
-    pass
-"""
+FREEZER = Path("/sys/fs/cgroup/freezer")  # cgroup v1's freezer, as `docker pause` uses
 
 
-def _starve(pid: int, seconds: float) -> None:
-    """Run nothing but a spinner on the loop's CPU for `seconds` (the loop pinned to it)."""
-    cpu = max(os.sched_getaffinity(0))
-    os.sched_setaffinity(pid, {cpu})
-    done = subprocess.run(
-        [sys.executable, "-c", _STARVE, str(cpu), str(seconds)],
-        capture_output=True,
-        text=True,
-        timeout=30,
-        check=False,
-    )
-    assert done.returncode == 0 and "spinning" in done.stdout, done.stderr
+@contextlib.contextmanager
+def _frozen(pid: int) -> Iterator[None]:
+    """The process frozen in a cgroup of its own (not stopped: no signal, and it does not
+    run), then thawed and put back."""
+    if not (FREEZER / "cgroup.procs").is_file():
+        pytest.fail(f"{FREEZER} is missing: this test needs cgroup v1's freezer (root)")
+    group = FREEZER / f"piezo-test-{os.getpid()}-{pid}"
+    group.mkdir()
+    try:
+        (group / "cgroup.procs").write_text(str(pid))
+        (group / "freezer.state").write_text("FROZEN")
+        deadline = time.monotonic() + 5.0
+        while (group / "freezer.state").read_text().strip() != "FROZEN":
+            assert time.monotonic() < deadline, "the loop process did not freeze"
+            time.sleep(0.001)
+        yield
+    finally:
+        (group / "freezer.state").write_text("THAWED")
+        with contextlib.suppress(OSError):  # gone already
+            (FREEZER / "cgroup.procs").write_text(str(pid))
+        group.rmdir()
 
 
-@pytest.mark.solo  # its spinner takes a whole CPU from everything else for 0.9 s
-@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs a CPU besides the loop's")
 def test_a_simulators_loop_the_machine_does_not_run_for_a_second_is_no_fault(
     server: Server,
 ) -> None:
-    """The simulated table moves only when its loop ticks: a loop the machine leaves runnable
-    for 0.9 s (beside the parallel suite one went 939 ms without a tick) is not hung. No fault,
-    no new loop process, and the next move settles."""
+    """The simulated table moves only when its loop ticks: a loop the machine does not run for
+    0.9 s (frozen, as `docker pause` does; beside the parallel suite one went 939 ms without a
+    tick) is not hung. No fault, no new loop process, and the next move settles."""
     with server.client() as client:
         move_and_settle(client, target_um=150.0)
         pid = _loop_pid(client)
-        before = get_state(client)["time_s"]
-        started = time.monotonic()
-        _starve(pid, 0.9)
-        wall_s = time.monotonic() - started
-        state = get_state(client)
-        # The stage's clock stood still for most of it: the loop really did not tick.
-        assert state["time_s"] - before < wall_s - 0.6, (state["time_s"] - before, wall_s)
+        with _frozen(pid):
+            before = get_state(client)["time_s"]
+            time.sleep(0.9)
+            state = get_state(client)
+            assert state["time_s"] == before  # the stage's clock stood still: no tick
+            assert Path(f"/proc/{pid}/stat").read_text().rsplit(") ", 1)[1][0] == "D"
         # Ticking again: a watchdog that judged the silence after it ended is seen too.
         state = wait_for_state(
             client, lambda s: s["time_s"] > state["time_s"] + 0.1, 5.0, "ticking again"
