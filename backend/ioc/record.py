@@ -230,7 +230,10 @@ class AxisRecord(PVGroup):
         self.console_mode = mode
         target = state.get("target_um")
         self.console_target = None if target is None else float(target)
-        if mode not in _MOVING_MODES and mode != "stopping":
+        if mode not in _MOVING_MODES:
+            # Stopping, the target is the halt point, where the table will hold: a re-trim
+            # there next is no motion, though no poll saw it holding in between (on a busy
+            # host one saw stopping, then precision, and DMOV toggled a second time).
             self.rest_target = self.console_target
         await self.update_status()
 

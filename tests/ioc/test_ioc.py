@@ -317,8 +317,9 @@ def test_a_fault_mid_move_fails_the_plan_with_an_alarm(
     target = 470.0 if _position(api) < 240.0 else 10.0
 
     def fault_soon() -> None:
+        # Moving (rough or precision): with two CPU hogs a poll missed the 0.1 s of rough.
         deadline = time.monotonic() + 5.0
-        while api.get("/axes/x/state").json()["mode"] != "rough":
+        while api.get("/axes/x/state").json()["mode"] not in ("rough", "precision"):
             assert time.monotonic() < deadline
             time.sleep(0.005)
         assert api.post("/sim/faults", json={"fault": "amplifier_overload"}).status_code == 202
