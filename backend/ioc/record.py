@@ -227,6 +227,8 @@ class AxisRecord(PVGroup):
         pulses = int(state.get("pulses", 0))
         if pulses != self.pulses.value:
             await self.pulses.write(pulses, verify_value=False)
+        if asked_at is not None and asked_at < self.ended_at:
+            return  # a move of ours ended while the fields above were written: asked before
         self.console_mode = mode
         target = state.get("target_um")
         self.console_target = None if target is None else float(target)
