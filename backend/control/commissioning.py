@@ -88,8 +88,12 @@ class Trace:
     # drive of the tick before, whenever it really arrived (a board on its own clock plays its
     # plan's prediction for a tick whose command came late).
     applied_v: list[float] = field(default_factory=list)
+    # The stage's clock at each reading: a host late for longer than a board's reply carries
+    # (64 readings) lost the readings in between, and the trace jumps over them.
+    time_s: list[float] = field(default_factory=list)
 
     def add(self, reading: Any, vcm_v: float) -> None:
+        self.time_s.append(float(reading.time_s))
         self.position_m.append(float(reading.position_m))
         self.current_a.append(float(reading.coil_current_a))
         self.vcm_v.append(vcm_v)
@@ -97,6 +101,14 @@ class Trace:
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return np.array(self.position_m), np.array(self.current_a), np.array(self.vcm_v)
+
+    def runs(self, dt_s: float) -> np.ndarray:
+        """Per reading, the number of the unbroken run of ticks it belongs to: a new run after
+        each reading lost. Without times (a trace built by hand), one run."""
+        t = np.array(self.time_s)
+        if t.size != len(self.position_m):
+            return np.zeros(len(self.position_m), dtype=int)
+        return np.concatenate(([0], np.cumsum(np.diff(t) > 1.5 * dt_s)))
 
 
 # --- the experiments ------------------------------------------------------------------------
@@ -282,10 +294,14 @@ def fit_coil(trace: Trace, offset_a: float, dt_s: float) -> dict[str, Measured]:
     # transport; a reported voltage comes with the reading after the tick it drove, delay -1):
     # the voltage is aligned with the current at the delay that fits best. Fitted at no delay,
     # a board's coil read 5.4 ohm and 135 mH for 3.66 ohm and 94 mH.
+    # Only over unbroken runs of ticks: across readings lost (a host late beyond what a reply
+    # carries) the equation does not hold, and such gaps fitted 4.28 ohm and 62 mH.
+    run = trace.runs(dt_s)
     best: tuple[float, int, np.ndarray, np.ndarray, np.ndarray] | None = None
     for delay in range(-1, MAX_DRIVE_DELAY_TICKS + 1):
         # I[k+1] = a I[k] + b V[k - delay], for every k both sides have
         ks = np.arange(max(delay, 0), min(i.size - 1, v.size + delay))
+        ks = ks[run[np.minimum(ks, ks - delay)] == run[ks + 1]]
         a_mat = np.column_stack([i[ks], v[ks - delay]])
         y = i[ks + 1]
         coef, _res, rank, _ = np.linalg.lstsq(a_mat, y, rcond=None)
@@ -310,15 +326,18 @@ def fit_coil(trace: Trace, offset_a: float, dt_s: float) -> dict[str, Measured]:
     }
 
 
-def _windows(x: np.ndarray, i: np.ndarray, dt_s: float) -> list[tuple[float, ...]]:
+def _windows(x: np.ndarray, i: np.ndarray, dt_s: float, run: np.ndarray) -> list[tuple[float, ...]]:
     """Every window of WINDOW_TICKS sliding one way faster than SLIDING_M_S on each tick:
-    (direction, acceleration from the second difference, triangle-weighted current, speed)."""
+    (direction, acceleration from the second difference, triangle-weighted current, speed).
+    None across readings lost (`run`, Trace.runs), nor next to them."""
     h = WINDOW_TICKS // 2
     span = h * dt_s
     speed = np.gradient(x, dt_s)
     weights = np.array([h - abs(k - h) for k in range(2 * h + 1)], dtype=float) / (h * h)
     out: list[tuple[float, ...]] = []
     for s in range(0, x.size - 2 * h - 1):
+        if run[max(s - 1, 0)] != run[s + 2 * h + 1]:
+            continue
         seg = speed[s : s + 2 * h + 1]
         d = 1.0 if seg[0] > 0 else -1.0
         if not np.all(d * seg > SLIDING_M_S):
@@ -344,7 +363,7 @@ def fit_sliding(
     rows: list[tuple[float, ...]] = []
     for trace in traces:
         x, i, _v = trace.arrays()
-        rows += _windows(x, i - offset_a, dt_s)
+        rows += _windows(x, i - offset_a, dt_s, trace.runs(dt_s))
     if len(rows) < 20 or len({r[0] for r in rows}) < 2:
         raise CommissioningError(
             f"sliding: {len(rows)} windows of sliding, too few each way to fit the mass and "

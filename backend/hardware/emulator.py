@@ -118,6 +118,10 @@ class Board:
         self._depth = np.full(RING, pr.DEPTH_NONE, dtype=np.uint8)
         self._status = np.zeros(RING, dtype=np.uint16)
         self._sub_s = 0.0  # physics already run within the current tick (a plan mid-tick)
+        # The coil drive integrated over the current tick (V s, and s): a plan mid-tick changes
+        # the drive part of the way through, and a reading reports the tick's mean.
+        self._vcm_vs = 0.0
+        self._vcm_s = 0.0
         self._plan_tick = 0  # the board's tick when the newest plan came
         self._depth_now = pr.DEPTH_NONE  # the plan index the current tick is played with
         self.horizon_trip: tuple[int, int, int] | None = None  # tick, last plan's tick, its end
@@ -254,6 +258,8 @@ class Board:
         """The physics; a stalled simulator is the board's own fault (drives off, latched)."""
         if self.latched & StageFault.SIMULATOR:
             return
+        self._vcm_vs += self.sim.vcm_voltage_v * duration_s
+        self._vcm_s += duration_s
         try:
             self.sim.advance(duration_s)
         except SimulatorStalled:
@@ -287,7 +293,11 @@ class Board:
         i = self.tick % RING
         self._pos[i] = position
         self._cur[i] = r.coil_current_a
-        self._vcm[i] = self.sim.vcm_voltage_v
+        # What the coil was driven with over the tick that ended here: its mean, when a plan
+        # came part of the way through (the voltage at the reading alone made the coil's fit see
+        # a slower coil: 106 mH for 94 commissioning over TCP on a busy host).
+        self._vcm[i] = self._vcm_vs / self._vcm_s if self._vcm_s > 0.0 else self.sim.vcm_voltage_v
+        self._vcm_vs = self._vcm_s = 0.0
         self._pzt[i] = self.sim.pzt_voltage_v
         self._status[i] = self._bits()
 

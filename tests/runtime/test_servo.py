@@ -466,3 +466,33 @@ def test_on_a_board_a_host_late_at_random_still_fits_the_coil_from_what_the_ampl
     assert fit["coil_resistance_ohm"].value == pytest.approx(3.657, rel=0.05), fit
     assert fit["coil_inductance_h"].value == pytest.approx(0.094, rel=0.08), fit
     assert fit["coil_resistance_ohm"].uncertainty <= 0.1 * fit["coil_resistance_ohm"].value, fit
+
+
+@pytest.mark.parametrize(
+    ("late_for", "phase_s"),
+    [(90, 0.3e-3), (6, 0.9e-3)],
+    ids=["late beyond a reply's 64 readings", "plans late in each tick"],
+)
+def test_on_a_board_a_busy_host_still_fits_the_coil_it_drives(
+    late_for: int, phase_s: float
+) -> None:
+    """A host late 90 ms at a time lost the readings a reply could not carry (64), and the fit
+    ran across the gaps (4.28 ohm, 62 mH for 3.66 ohm, 94 mH). A host whose plans come 0.9 ms
+    into the tick changed the drive that late in it, and the reading gave the voltage at its end
+    (3.88 ohm). The fit keeps to unbroken runs of ticks, and the board reports each tick's mean
+    drive."""
+    rng = np.random.default_rng(late_for)
+    starts = range(420, 1500, 170) if late_for > 10 else rng.choice(2000, size=150, replace=False)
+    late_ticks = {int(t) + d for t in starts for d in range(late_for)}
+    run = BoardRun(
+        start_m=200e-6,
+        seed=3,
+        late=lambda tick: tick in late_ticks,
+        horizon_ticks=100,
+        phase_s=phase_s,
+    )
+    run.ticks(300)
+    coil = _run_experiment(run, "coil", (0.5,))
+    fit = cm.fit_coil(coil["trace"], 0.0, 1e-3)
+    assert fit["coil_resistance_ohm"].value == pytest.approx(3.657, rel=0.03), fit
+    assert fit["coil_inductance_h"].value == pytest.approx(0.094, rel=0.06), fit
