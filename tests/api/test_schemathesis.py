@@ -24,6 +24,9 @@ SEED = 20261215
 # schema alone: about 1,700 in 11 s). With the token on an idle 2-core VM: 20 gave 2,741
 # requests in 28 s, 60 gave 4,589 in 50 s; the 20 slowest of the suite were these three.
 EXAMPLES = 20
+# Without the header every request is refused (401) whatever its body: the coverage phase's
+# cases and a few per operation show that; more would only repeat the refusal (16 s, not 35).
+REFUSED_EXAMPLES = 5
 # A bound on a run, not a figure: beside the parallel suite a run took 173 s (80 s alone).
 RUN_LIMIT_S = 360
 SUMMARY = re.compile(r"(\d+) generated, (\d+) passed")
@@ -31,13 +34,13 @@ TOKEN = "fuzz-token"
 
 
 def _schemathesis(
-    server: Server, *headers: str, tmp: Path, exclude: tuple[str, ...]
+    server: Server, *headers: str, tmp: Path, exclude: tuple[str, ...], examples: int
 ) -> tuple[int, str]:
     args = [sys.executable, "-m", "schemathesis.cli", "--config-file", str(CONFIG), "run"]
     for name in exclude:
         args += ["--exclude-name", name]
     args += [f"{server.base_url}/openapi.json", "--checks", "all", "--seed", str(SEED)]
-    args += ["--max-examples", str(EXAMPLES), "--workers", "1", "--no-color"]
+    args += ["--max-examples", str(examples), "--workers", "1", "--no-color"]
     args += ["--generation-database", "none", "--report-dir", str(tmp)]
     for header in headers:
         args += ["--header", header]
@@ -73,7 +76,10 @@ def test_schemathesis_finds_nothing(
         with server.client("schemathesis", **dict(h.split(": ", 1) for h in headers)) as client:
             lease = client.post("/lease").json()["lease_token"]
         headers.append(f"X-Lease-Token: {lease}")
-    status, output = _schemathesis(server, *headers, tmp=tmp_path, exclude=exclude)
+    examples = EXAMPLES if token is None or send_token else REFUSED_EXAMPLES
+    status, output = _schemathesis(
+        server, *headers, tmp=tmp_path, exclude=exclude, examples=examples
+    )
     summary = SUMMARY.search(output)
     assert status == 0 and summary is not None, output[-6000:]
     generated, passed = map(int, summary.groups())
