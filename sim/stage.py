@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sim.electronics import dac_bipolar, dac_unipolar, gap_sensor, quantize, require_finite
+from sim.errors import PulseBusyError, SimulatorStalled
 from sim.integrator import (
     DEFAULT_ATOL,
     DEFAULT_RTOL,
@@ -36,20 +37,6 @@ NOISE_BLOCK = 4096
 # a budget that runs out means the integrator is stuck, which it must never be.
 STEP_BUDGET_MIN = 10_000
 STEP_BUDGET_PER_S = 5_000_000
-
-
-class PulseBusyError(RuntimeError):
-    """A PZT pulse was fired while the previous one is still on."""
-
-
-class SimulatorStalled(RuntimeError):  # noqa: N818 - a named fault, as users see it
-    """The integrator spent its step budget without reaching the end of an advance: a defect
-    of the simulator, never of the plant. `replay` is the state before that advance, as plain
-    data (`SimStage.from_replay(replay).advance(replay["duration_s"])` repeats it)."""
-
-    def __init__(self, message: str, replay: dict[str, Any]) -> None:
-        super().__init__(message)
-        self.replay = replay
 
 
 class Reading(NamedTuple):

@@ -7,11 +7,15 @@ else reaches the plant through the Stage interface, a plant file through `load_p
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from backend.hardware.stage import TICK_S, DrivePlan, Stage, StageFault
-from sim import ParameterError, SimStage, SimulatorStalled, StageParams
-from sim.vcm_alone import VcmAlone
+from sim.errors import SimulatorStalled
+from sim.params import ParameterError, StageParams
+
+if TYPE_CHECKING:
+    from sim.stage import SimStage
+    from sim.vcm_alone import VcmAlone
 
 INJECTABLE = {
     "sensor_dropout": StageFault.SENSOR_MISSING,
@@ -37,6 +41,8 @@ def plant_from_values(values: dict[str, Any] | None) -> StageParams:
 
 def vcm_alone(params: StageParams, seed: int, dt_s: float) -> VcmAlone:
     """The VCM alone on the simulated bench (the paper's identification experiment)."""
+    from sim.vcm_alone import VcmAlone
+
     return VcmAlone(params, seed, dt_s=dt_s)
 
 
@@ -95,6 +101,8 @@ class SimulatedStage(Stage):
         _ = self._sim.pzt_voltage_v
 
     def _new_sim(self, position_m: float, time_s: float) -> SimStage:
+        from sim.stage import SimStage  # the compiled physics, loaded by the first stage
+
         return SimStage(
             self.params, seed=self._seed, initial_position_m=position_m, start_time_s=time_s
         )
