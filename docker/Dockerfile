@@ -29,10 +29,11 @@ RUN python3 -m venv /opt/venv \
     && chown console:console /data /var/cache/piezo-console /var/cache/piezo-console/*
 WORKDIR /app
 
-# The runtime dependencies first (pyproject.toml alone, with empty packages), so that a change
-# to the sources does not reinstall them. No dev extras.
-COPY pyproject.toml README.md ./
-RUN mkdir sim backend && touch sim/__init__.py backend/__init__.py \
+# The runtime dependencies first (pyproject.toml alone, with empty packages and an empty
+# README), so that a change to the sources or the README does not reinstall them (a minute).
+# No dev extras.
+COPY pyproject.toml ./
+RUN mkdir sim backend && touch README.md sim/__init__.py backend/__init__.py \
     && pip install --quiet -e . \
     && rm -rf sim backend
 
