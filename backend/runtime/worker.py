@@ -252,6 +252,13 @@ class _Clock:
         stage, servo, shared = self.stage, self.servo, self.shared
         stage.keepalive = lambda: shared.set_heartbeat(time.monotonic())
         url = getattr(stage, "url", "sim")
+        n = stage.collect()
+        if n:
+            servo.observe(stage.readings[n - 1])
+        # This loop's state in the shared block before the console hears it runs: on Ready the
+        # console drops what it said for a lost loop (a replacement's latched fault), and the
+        # block still held the killed loop's last sample (mode rough, seen with two CPU hogs).
+        self._publish(0.0, time.monotonic())
         self.outbox.put(
             Ready(
                 pid=self.pid,
@@ -265,9 +272,6 @@ class _Clock:
         )
         tick_s = stage.tick_s
         realtime = stage.realtime
-        n = stage.collect()
-        if n:
-            servo.observe(stage.readings[n - 1])
         t0 = time.perf_counter()
         k = 0
         next_stats = 0.0

@@ -11,12 +11,13 @@ from multiprocessing.connection import Connection
 import pytest
 
 from backend.control.model import NominalModel
+from backend.hardware import rtsched
 from backend.hardware.sim_stage import SimulatedStage
 from backend.records import Mode
 from backend.runtime import commands as cmd
 from backend.runtime.servo import Servo
-from backend.runtime.shared import AxisShared
-from backend.runtime.worker import LoopSpec, StageSpec, _Clock, _Outbox
+from backend.runtime.shared import AxisShared, S
+from backend.runtime.worker import LoopSpec, Ready, StageSpec, _Clock, _Outbox
 
 
 @dataclass
@@ -113,3 +114,40 @@ def test_a_jog_sent_before_a_stop_in_the_same_tick_never_starts(loop: Loop) -> N
         loop.tick()
     assert loop.clock.servo.mode is not Mode.JOGGING
     assert abs(loop.clock.servo.position_m - at) < 0.1e-6
+
+
+def test_a_replacement_loop_shows_its_latched_fault_before_it_says_it_runs() -> None:
+    """The console, told Ready, stops saying the loop was lost and reads the shared block: a
+    replacement's latched fault must be there by then, not the killed loop's last sample (mode
+    rough: the state a test read with two CPU hogs running)."""
+    shared = AxisShared.create("worker-ready")
+    stage = SimulatedStage(seed=0, initial_position_m=100e-6)
+    try:
+        block = shared.begin_write()  # the killed loop's last sample: a move under way
+        block[S.MODE] = Mode.ROUGH.code
+        block[S.PID] = 1
+        shared.end_write()
+        reason = "control loop process killed by SIGKILL"
+        config = cmd.ServoConfig.for_sensor(-10e-6, 490e-6)
+        commands_rx, _commands_tx = mp.Pipe(duplex=False)
+        _events_rx, events_tx = mp.Pipe(duplex=False)
+        seen: list[tuple[Mode, str | None]] = []
+
+        class Told(_Outbox):
+            def put(self, event: object) -> None:
+                if isinstance(event, Ready):
+                    view = shared.read()
+                    seen.append((view.mode, view.fault))
+                super().put(event)
+
+        outbox = Told(events_tx)
+        servo = Servo(stage, config, NominalModel.reference(), shared.ring, outbox.put, reason)
+        spec = LoopSpec("x", StageSpec(), config, shared.path, fault=reason)
+        running = [False]  # Ready, then out: the first tick is not needed
+        _Clock(stage, servo, shared, commands_rx, outbox, spec, running).run(
+            rtsched.make_realtime(None)
+        )
+        assert seen == [(Mode.FAULT, reason)]
+    finally:
+        stage.close()
+        shared.close()
