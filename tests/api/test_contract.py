@@ -68,11 +68,18 @@ def operator(secured: Server) -> Iterator[httpx.Client]:
         if state["mode"] in ("estop", "fault"):
             assert client.post("/reset").status_code == 202
         wait_for_state(client, lambda s: s["mode"] in ("idle", "holding"), 10.0, "at rest")
+        response = client.patch("/config", json={"controller": "hybrid"})
+        assert response.status_code == 200, response.text
         yield client
 
 
 def _moving(operator: httpx.Client, target_um: float) -> str:
-    """Start a long move and return its id once the table is on its way."""
+    """Start a long move and return its id once the table is on its way. On the paper's tuning
+    (1.3 s for 450 um, most of it rough): the default's move of 0.3 s was over between two
+    polls of a client and a server starved by two CPU hogs. The next test's `operator` puts
+    the default back."""
+    response = operator.patch("/config", json={"controller": "paper"})
+    assert response.status_code == 200, response.text
     move_id = move(operator, target_um=target_um)
     wait_for_state(operator, lambda s: s["mode"] == "rough", 2.0, "rough motion")
     return move_id
