@@ -44,13 +44,32 @@ def plant_and_profile(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, P
     return plant, profile
 
 
-def _settle_times(server: Server) -> list[float | None]:
+def _settle_times(server: Server, until_slow: bool = False) -> list[float | None]:
+    """Each target's settle time (None: not settled). With until_slow, the first move still
+    under way after 1.5 s of stage time is stopped and the trial ends there: it cannot settle
+    within 1 s, and a crawling move would run to its timeout."""
     times: list[float | None] = []
     with server.client() as api:
         assert api.post("/lease/takeover").status_code == 200
         wait_for_state(api, lambda s: s["mode"] in ("idle", "holding"), 10.0, "at rest")
         for target in TARGETS_UM:
-            record = wait_for_move(api, move(api, target_um=target), timeout_s=15.0)
+            move_id = move(api, target_um=target)
+            if until_slow:
+                sent_s = api.get("/state").json()["time_s"]
+                state = wait_for_state(
+                    api,
+                    lambda s, t0=sent_s: (
+                        s["mode"] not in ("rough", "precision") or s["time_s"] - t0 > 1.5
+                    ),
+                    15.0,
+                    "the move ended or 1.5 s of stage time passed",
+                )
+                if state["mode"] in ("rough", "precision"):
+                    assert api.post("/stop").status_code == 202
+                    assert wait_for_move(api, move_id)["status"] == "stopped"
+                    times.append(None)
+                    return times
+            record = wait_for_move(api, move_id, timeout_s=15.0)
             metrics = record["metrics"] or {}
             times.append(metrics.get("settle_s") if record["status"] == "settled" else None)
             if api.get("/state").json()["mode"] == "fault":  # a move that timed out latches
@@ -75,11 +94,11 @@ def test_serve_with_a_profile_drives_the_stage_it_was_measured_on(
         tuned.terminate()
     nominal = Server(tmp_path / "nominal", "--no-viser", "--plant", str(plant))
     try:
-        nominal_times = _settle_times(nominal)
+        nominal_times = _settle_times(nominal, until_slow=True)
     finally:
         nominal.terminate()
     assert all(t is not None and t <= 1.0 for t in tuned_times), tuned_times
-    assert sum(t is not None and t <= 1.0 for t in nominal_times) < len(TARGETS_UM), nominal_times
+    assert any(t is None or t > 1.0 for t in nominal_times), nominal_times
 
 
 def test_serve_with_a_bad_profile_exits_2_naming_it(tmp_path: Path) -> None:
