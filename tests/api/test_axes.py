@@ -215,11 +215,23 @@ def test_a_coordinated_move_with_one_bad_target_moves_no_axis(api: httpx.Client)
 
 def test_estop_stops_every_axis_and_an_axis_stop_only_its_own(api: httpx.Client) -> None:
     # Long moves from wherever the tests before left each axis (a target where an axis
-    # already holds would not move it at all).
+    # already holds would not move it at all), on the paper's tuning (1.3 s, most of it rough):
+    # the default's 0.3 s moves leave a poll starved by a busy machine no time to see them.
     targets = {}
     for axis in AXES:
         at = api.get(f"/axes/{axis}/state").json()["position_um"]
         targets[axis] = 450.0 if at < 235.0 else 20.0
+        patched = api.patch(f"/axes/{axis}/config", json={"controller": "paper"})
+        assert patched.status_code == 200, patched.text
+    try:
+        _estop_every_axis_and_stop_one(api, targets)
+    finally:
+        _at_rest(api)
+        for axis in AXES:
+            api.patch(f"/axes/{axis}/config", json={"controller": "hybrid"})
+
+
+def _estop_every_axis_and_stop_one(api: httpx.Client, targets: dict[str, float]) -> None:
     response = api.post("/moves", json={"targets_um": targets})
     assert response.status_code == 202
     for axis in AXES:
