@@ -523,6 +523,9 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _emulator(args: argparse.Namespace) -> int:
+    from backend.hardware import rtsched
+
+    rtsched.one_blas_thread()  # before numpy loads: the board keeps a clock at SCHED_FIFO
     from backend.hardware import emulator
 
     params = _load_plant(args.plant)

@@ -1,5 +1,3 @@
-"""One stage interface for the simulated stage and real devices, and its implementations."""
-
-from backend.hardware.stage import Stage, StageFault, StageReading
-
-__all__ = ["Stage", "StageFault", "StageReading"]
+"""One stage interface for the simulated stage and real devices (backend.hardware.stage), and its
+implementations. Nothing is imported here: a process that keeps a clock sets its environment
+(rtsched) before numpy loads."""

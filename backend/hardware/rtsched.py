@@ -16,6 +16,18 @@ DEFAULT_PRIORITY = 50
 # tick never holds up a board's answer (on one machine they share the cores).
 BOARD_PRIORITY = DEFAULT_PRIORITY + 10
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
+# A process that keeps a clock does its linear algebra (the simulator's propagators) in its own
+# thread. A BLAS pool started after the process took SCHED_FIFO inherits it: two control loops
+# starting at once on two cores each spun at real-time priority waiting for a pool worker that
+# could never run (the machine stood still for minutes). Read when the BLAS library loads: set
+# in the environment of such a process before it imports numpy (`one_blas_thread`).
+ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def one_blas_thread() -> None:
+    """This process's children (and this process, if numpy is not loaded yet) use one BLAS
+    thread; a user's own setting is replaced: a clock's process never waits on a pool."""
+    os.environ.update(ONE_BLAS_THREAD)
 
 
 @dataclass(frozen=True, slots=True)

@@ -25,6 +25,7 @@ from dataclasses import replace
 from multiprocessing.connection import Connection
 from typing import Any
 
+from backend.hardware import rtsched
 from backend.hardware.stage import TICK_S
 from backend.runtime import commands as cmd
 from backend.runtime.shared import AxisShared
@@ -199,6 +200,7 @@ class LoopProcess:
         self.ready = None
         self.failure = None
         self.shared.clear_heartbeat()
+        rtsched.one_blas_thread()  # the loop process inherits it
         proc.start()
         commands_rx.close()
         events_tx.close()

@@ -297,3 +297,20 @@ def wait_for_move_end(client: httpx.Client, move_id: str) -> dict[str, Any]:
             return record
         assert time.monotonic() < deadline, record
         time.sleep(0.01)
+
+
+def test_the_loop_is_the_only_thread_at_real_time_priority_in_its_process(
+    server: Server,
+) -> None:
+    """A thread pool started after the loop took SCHED_FIFO inherits it: the simulator's BLAS
+    pool did, and two consoles starting at once on this 2-core machine each spun at real-time
+    priority waiting for a pool worker that could never run, for minutes."""
+    with server.client() as client:
+        move_and_settle(client, target_um=50.0)
+        pid = _loop_pid(client)
+    fifo = [
+        int(tid)
+        for tid in os.listdir(f"/proc/{pid}/task")
+        if os.sched_getscheduler(int(tid)) == os.SCHED_FIFO
+    ]
+    assert fifo == [pid], f"threads at SCHED_FIFO in the loop process {pid}: {fifo}"
