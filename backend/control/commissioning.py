@@ -55,6 +55,12 @@ SLIDING_M_S = 2.5e-3  # past the Stribeck region (its 1 mm/s), where friction is
 PULSE_AMPLITUDES_V = (10.0, 20.0, 40.0, 80.0, 120.0)
 PULSE_REPEATS = 3
 PULSE_WIDTH_S = 2e-3
+# A repeat of a pulse whose readings show the board played a plan beyond the experiment's held
+# drive (a host late more than HOLD_TICKS) is measured again, at most this many times.
+PULSE_ATTEMPTS = 6
+# How many ticks of a plan carry an experiment's drive (a board plays it a tick or two late);
+# beyond, zeros: a host that stops answering leaves the coil unpowered, not ramping.
+HOLD_TICKS = 3
 MAX_DRIVE_DELAY_TICKS = 4  # a board's drive may lag the reading it answers by this many ticks
 MARGIN_M = 20e-6  # an experiment stops this far inside a soft limit
 BACK_M = 10e-6  # a table released springs back its presliding (a few um): not a runaway
@@ -192,21 +198,43 @@ def pulses(
         yield (v, 0.0)
     for amplitude in amplitudes:
         for _ in range(PULSE_REPEATS):
-            before = 0.0
-            for _ in range(10):
-                reading = yield (v, 0.0)
-                before += reading.position_m / 10
-            yield (v, amplitude)
-            for _ in range(20):
-                yield (v, 0.0)
-            after = 0.0
-            for _ in range(10):
-                reading = yield (v, 0.0)
-                after += reading.position_m / 10
-            steps[amplitude].append(direction * (after - before))
+            for _attempt in range(PULSE_ATTEMPTS):
+                step, held = yield from _pulse_step(v, amplitude)
+                if held:
+                    break
+            else:
+                raise CommissioningError(
+                    f"pulses: {PULSE_ATTEMPTS} times in a row the board played a plan more "
+                    f"than {HOLD_TICKS} ticks old while a {amplitude:g} V pulse was measured "
+                    "(the hold thrust dropped): the host or the link is too slow for it"
+                )
+            steps[amplitude].append(direction * step)
     for _ in range(20):
         yield (0.0, 0.0)
     return {"steps": steps, "direction": direction}
+
+
+def _pulse_step(v: float, amplitude: float) -> Generator[Drive, Any, tuple[float, bool]]:
+    """One pulse under the thrust v: the step (the reading's mean over 10 ticks after it, less
+    over 10 before), and whether every tick of it played the experiment's drive (a late host's
+    board ran past the plan's held ticks onto zeros, and the table gave back its presliding)."""
+    held = True
+    before = 0.0
+    for _ in range(10):
+        reading = yield (v, 0.0)
+        before += reading.position_m / 10
+        held = held and reading.plan_depth < HOLD_TICKS
+    reading = yield (v, amplitude)
+    held = held and reading.plan_depth < HOLD_TICKS
+    for _ in range(20):
+        reading = yield (v, 0.0)
+        held = held and reading.plan_depth < HOLD_TICKS
+    after = 0.0
+    for _ in range(10):
+        reading = yield (v, 0.0)
+        after += reading.position_m / 10
+        held = held and reading.plan_depth < HOLD_TICKS
+    return after - before, held
 
 
 def experiment(kind: str, model: NominalModel, dt_s: float, args: tuple[float, ...]) -> Experiment:

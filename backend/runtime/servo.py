@@ -33,7 +33,6 @@ GAP_SLACK_TICKS = 5  # readings missing: that long beyond the horizon
 RECOVER_IN_RANGE_TICKS = 5  # readings in range before it halts
 IN_POSITION_SLACK = 1 + 1e-6  # "within 10 nm" whatever the float rounding
 REPLAN_M = 10e-6  # a rough move this far off its reference after a late host is planned again
-EXPERIMENT_HOLD_TICKS = 3  # a commissioning experiment's drive, held over a late plan
 _LATCHED = frozenset((Mode.FAULT, Mode.ESTOP))
 _CODE = {m: m.code for m in Mode}
 _OUT_OF_RANGE = int(StageFault.SENSOR_OUT_OF_RANGE)
@@ -540,7 +539,7 @@ class Servo:
             # With zeros from the second tick on, a board applied two thirds of the coil
             # steps' voltage, and its coil read 5.4 ohm for 3.66.
             plan.zero(count)
-            plan.vcm_v[: min(EXPERIMENT_HOLD_TICKS, count)] = self._experiment_vcm_v
+            plan.vcm_v[: min(cm.HOLD_TICKS, count)] = self._experiment_vcm_v
             plan.pulse_amplitude_v = self._experiment_pulse_v
             plan.pulse_width_s = cm.PULSE_WIDTH_S
             self.stage.send(plan)

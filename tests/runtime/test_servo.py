@@ -496,3 +496,26 @@ def test_on_a_board_a_busy_host_still_fits_the_coil_it_drives(
     fit = cm.fit_coil(coil["trace"], 0.0, 1e-3)
     assert fit["coil_resistance_ohm"].value == pytest.approx(3.657, rel=0.03), fit
     assert fit["coil_inductance_h"].value == pytest.approx(0.094, rel=0.06), fit
+
+
+def test_on_a_board_a_host_late_for_tens_of_ticks_still_measures_each_pulse_under_its_hold_thrust() -> (
+    None
+):
+    """A host late 40 ms at a time let the board run past the three ticks of hold thrust a plan
+    carries onto zeros: the table gave back its presliding while a step was measured, and
+    commissioning over TCP beside the compose demo stopped on "pzt_step_gain_backward_m ... is
+    a poor fit (64 % uncertain)". A repeat whose readings show a plan that old is measured
+    again."""
+    on_time = BoardRun(start_m=200e-6, seed=3)
+    on_time.ticks(300)
+    fit_on_time = cm.fit_pulses(_run_experiment(on_time, "pulses", (1.5, -1.0)), 10e-9)
+    starts = range(380, 4000, 230)
+    late_ticks = {t + d for t in starts for d in range(40)}
+    run = BoardRun(start_m=200e-6, seed=3, late=lambda tick: tick in late_ticks, horizon_ticks=100)
+    run.ticks(300)
+    fired = run.board.pulses_fired
+    fit = cm.fit_pulses(_run_experiment(run, "pulses", (1.5, -1.0)), 10e-9)
+    assert run.board.pulses_fired - fired >= 15
+    gain, expected = fit["pzt_step_gain_backward_m"], fit_on_time["pzt_step_gain_backward_m"]
+    assert gain.value == pytest.approx(expected.value, rel=0.15), (fit, fit_on_time)
+    cm.check_fits(fit)
