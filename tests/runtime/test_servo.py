@@ -498,9 +498,7 @@ def test_on_a_board_a_busy_host_still_fits_the_coil_it_drives(
     assert fit["coil_inductance_h"].value == pytest.approx(0.094, rel=0.06), fit
 
 
-def test_on_a_board_a_host_late_for_tens_of_ticks_still_measures_each_pulse_under_its_hold_thrust() -> (
-    None
-):
+def test_on_a_board_a_host_late_for_tens_of_ticks_measures_each_pulse_under_its_thrust() -> None:
     """A host late 40 ms at a time let the board run past the three ticks of hold thrust a plan
     carries onto zeros: the table gave back its presliding while a step was measured, and
     commissioning over TCP beside the compose demo stopped on "pzt_step_gain_backward_m ... is
