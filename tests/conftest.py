@@ -13,6 +13,8 @@ from playwright.sync_api import Browser, Playwright, sync_playwright
 from backend.benchmarks.console import CHROMIUM, CHROMIUM_ARGS
 from tests.postgres import fresh_database, postgres_server
 
+REPORTS = pytest.StashKey[dict[str, pytest.TestReport]]()
+
 # The files that take longest, longest first: the parallel suite (pytest-xdist, a file per
 # worker at a time) starts them first, so that no long file starts last and runs on alone.
 LONGEST_FIRST = (
@@ -29,6 +31,15 @@ LONGEST_FIRST = (
     "tests/device/test_console.py",
     "tests/api/test_profile.py",
 )
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Iterator[None]:
+    """Each phase's report on the test item (item.stash[REPORTS]), for fixtures that show the
+    logs of the processes a failed test ran against."""
+    report = yield
+    item.stash.setdefault(REPORTS, {})[report.when] = report
+    return report
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

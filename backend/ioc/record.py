@@ -7,6 +7,9 @@ rely on it:
   once per move, and the put completes only when the move has ended: settled within the
   tolerance (.RDBD), or not (stopped, failed, e-stopped, the console lost), in which case the
   put fails and .RBV carries an alarm (MINOR for a stop, MAJOR for a fault);
+- a put to .VAL that cannot move (outside the limits, a read-only IOC, the console lost or
+  refusing it) fails, and DMOV still goes 1 -> 0 -> 1 with .RBV in a MAJOR alarm: a client
+  that waits for DMOV (EpicsMotor) gets its answer;
 - a new .VAL mid-move supersedes the old target without a DMOV toggle; every put pending
   completes with the move that ends the motion;
 - .RBV is the sensor's reading, at up to RBV_RATE_HZ while moving and on every change at rest,
@@ -333,17 +336,23 @@ class AxisRecord(PVGroup):
     # --- motion --------------------------------------------------------------------------
     async def move_to(self, user_target: float) -> None:
         """Move to a user position; returns when the move has settled, raises if it did not."""
-        self.refuse_if_read_only()
-        self.refuse_if_lost()
+        try:
+            self.refuse_if_read_only()
+            self.refuse_if_lost()
+        except MoveRefused as exc:
+            await self.refused(str(exc))
+            raise
         f = self.f
         dial = self.dial(user_target)
         lo, hi = float(f.dial_low_limit.value), float(f.dial_high_limit.value)
         if not lo <= dial <= hi:
             await f.limit_violation.write(1, verify_value=False)
-            raise MoveRefused(
+            why = (
                 f"{user_target:.{PREC}f} um is outside the soft limits "
                 f"{self.user(lo):.{PREC}f} to {self.user(hi):.{PREC}f} um: nothing moved"
             )
+            await self.refused(why)
+            raise MoveRefused(why)
         if f.limit_violation.value:
             await f.limit_violation.write(0, verify_value=False)
         self.generation += 1
@@ -356,10 +365,12 @@ class AxisRecord(PVGroup):
         try:  # the move first: the record's fields follow once the console has it
             accepted = await self.client.move(target_um=dial, wait=False)
         except ConsoleError as exc:
+            why = f"the console refused the move: {exc}"
             if starting and generation == self.generation:
-                self.pending = False  # nothing moved: DMOV never left 1
+                self.pending = False
+                await self.refused(why)
                 self.done.set()
-            raise MoveRefused(f"the console refused the move: {exc}") from exc
+            raise MoveRefused(why) from exc
         if starting:
             self.external = False
             self.settled_hold = False  # this move's samples are the news now
@@ -374,6 +385,23 @@ class AxisRecord(PVGroup):
         if self.follower is None or self.follower.done():
             self.follower = asyncio.create_task(self.follow())
         await self.wait_end()
+
+    async def refused(self, why: str) -> None:
+        """A move refused, nothing moved: .DMOV 1 -> 0 -> 1 all the same, with .RBV in a MAJOR
+        alarm, as a motor record answers a move it cannot make. EpicsMotor puts .VAL without
+        waiting and ends its move on DMOV's return to 1: with DMOV left at 1, its plan waited
+        for good. Not while a motion is under way (a refused new target leaves it running)."""
+        if self.pending or self.external:
+            return
+        log.warning("%s%s: %s", self.link.prefix, self.axis, why)
+        f = self.f
+        self.outcome_severity = AlarmSeverity.MAJOR_ALARM
+        await self.set_alarm(AlarmStatus.STATE, AlarmSeverity.MAJOR_ALARM)
+        await f.done_moving_to_value.write(0, verify_value=False)
+        await f.motor_is_moving.write(1, verify_value=False)
+        await f.motor_is_moving.write(0, verify_value=False)
+        await f.done_moving_to_value.write(1, verify_value=False)
+        await self.update_status()
 
     async def wait_end(self) -> None:
         await self.done.wait()

@@ -17,6 +17,7 @@ import httpx
 import pytest
 
 from backend.benchmarks.harness import Console, Ioc, Repeater, ca_env, free_ca_port
+from tests.conftest import REPORTS
 
 # caproto's client leaves a socket open when it checks for a running repeater (its own code,
 # not ours): with warnings as errors that would fail the test that first connects.
@@ -25,6 +26,7 @@ pytestmark = [
     pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning"),
 ]
 
+MOVE_TIMEOUT_S = 60.0  # an ophyd move not done by then fails (a hung one would wait forever)
 TOLERANCE_UM = 0.010 * (1 + 1e-6)  # the console's default tolerance (10 nm), one sensor step
 PREFIX = "TST:"
 
@@ -60,6 +62,21 @@ def ioc(ca: dict[str, str], console: Console) -> Iterator[Ioc]:
     process.terminate()
 
 
+@pytest.fixture(autouse=True)
+def _logs_of_a_failure(request: pytest.FixtureRequest) -> Iterator[None]:
+    """A failed test prints what the IOC and the console it ran against logged."""
+    yield
+    reports = request.node.stash.get(REPORTS, {})
+    if not any(r.failed for r in reports.values()):
+        return
+    for name in ("ioc", "console"):
+        process = request.node.funcargs.get(name)
+        if process is None and name in request.fixturenames:
+            process = request.getfixturevalue(name)
+        if process is not None:
+            print(f"--- {name} (pid {process.pid}) ---\n{''.join(process.stderr)[-20000:]}")
+
+
 @pytest.fixture(scope="module")
 def api(console: Console) -> Iterator[httpx.Client]:
     with httpx.Client(base_url=f"{console.base_url}/api/v1", timeout=10.0) as client:
@@ -73,7 +90,9 @@ def ophyd_motors(ioc: Ioc) -> dict[str, Any]:
     set_cl("caproto")
     from ophyd import EpicsMotor
 
-    motors = {a: EpicsMotor(f"{PREFIX}{a}", name=f"m{a}") for a in ("x", "y")}
+    motors = {
+        a: EpicsMotor(f"{PREFIX}{a}", name=f"m{a}", timeout=MOVE_TIMEOUT_S) for a in ("x", "y")
+    }
     for m in motors.values():
         m.wait_for_connection(timeout=20)
     return motors
@@ -340,6 +359,34 @@ def test_a_fault_mid_move_fails_the_plan_with_an_alarm(
     assert int(rbv.metadata.severity) == 2, rbv.metadata  # MAJOR
     assert "amplifier" in _text(read(f"{PREFIX}x:FAULT", repeater=False).data)
     _at_rest(api)  # reset through {PREFIX}RESET
+
+
+def test_a_move_the_console_refuses_fails_the_clients_move_at_once(
+    ophyd_motors: dict[str, Any], run_engine: Any, api: httpx.Client
+) -> None:
+    """E-stopped, the console refuses a move. The record still toggles .DMOV (with .RBV in a
+    MAJOR alarm), as a motor record does for a move it cannot make: EpicsMotor puts VAL
+    without waiting and ends its move on DMOV's 0 -> 1, so a put refused with DMOV left at 1
+    hung its plan for good."""
+    import bluesky.plan_stubs as bps
+    from bluesky.utils import FailedStatus
+    from caproto.sync.client import read, write
+
+    _at_rest(api)
+    before, moves = _position(api), _move_count(api)
+    write(f"{PREFIX}ESTOP", 1, notify=True, repeater=False)
+    try:
+        started = time.monotonic()
+        with pytest.raises(FailedStatus):
+            run_engine(bps.mv(ophyd_motors["x"], before + 20.0))
+        assert time.monotonic() - started < 10.0
+        rbv = read(f"{PREFIX}x.RBV", data_type="time", repeater=False)
+        assert int(rbv.metadata.severity) == 2, rbv.metadata  # MAJOR
+        assert int(read(f"{PREFIX}x.DMOV", repeater=False).data[0]) == 1
+        assert _move_count(api) == moves, "a move was started"
+        assert abs(_position(api) - before) <= TOLERANCE_UM
+    finally:
+        _at_rest(api)  # through {PREFIX}RESET
 
 
 def test_two_axes_in_a_grid_scan(
