@@ -200,6 +200,13 @@ class _Session:
             self.lease_token = data["lease_token"]
         return data
 
+    def lease_taken_since(self, sent: str | None) -> bool:
+        """A command refused (409) went without a lease token that another call of this client
+        took meanwhile: sent again with it, it is this client's. Two axes of one IOC sent
+        their first moves at once; the one that lost the race to the lease was refused as
+        "another console has control", by its own client."""
+        return sent is None and self.lease_token is not None
+
     def unreachable(self, exc: Exception) -> ConsoleError:
         return ConsoleError(f"cannot reach the console at {self.api_url}: {exc}")
 
@@ -633,14 +640,23 @@ class ConsoleClient(_Calls):
                 time.sleep(step.seconds)
                 continue
             try:
-                response = self._http.request(
-                    step.method, step.path, **self._session.request_args(step)
-                )
-                answer = self._session.answer(step, response)
+                answer = self._send(step)
             except httpx.TransportError as exc:
                 failure = self._session.unreachable(exc)
             except ConsoleError as exc:
                 failure = exc
+
+    def _send(self, step: _Request) -> Any:
+        session = self._session
+        sent = session.lease_token
+        response = self._http.request(step.method, step.path, **session.request_args(step))
+        try:
+            return session.answer(step, response)
+        except ConflictError:
+            if not session.lease_taken_since(sent):
+                raise
+        response = self._http.request(step.method, step.path, **session.request_args(step))
+        return session.answer(step, response)
 
     def telemetry(
         self, open_timeout_s: float = 10.0, axes: list[str] | None = None
@@ -703,14 +719,24 @@ class AsyncConsoleClient(_Calls):
                 await asyncio.sleep(step.seconds)
                 continue
             try:
-                response = await self._http.request(
-                    step.method, step.path, **self._session.request_args(step)
-                )
-                answer = self._session.answer(step, response)
+                answer = await self._send(step)
             except httpx.TransportError as exc:
                 failure = self._session.unreachable(exc)
             except ConsoleError as exc:
                 failure = exc
+
+    async def _send(self, step: _Request) -> Any:
+        session = self._session
+        sent = session.lease_token
+        http = self._http
+        response = await http.request(step.method, step.path, **session.request_args(step))
+        try:
+            return session.answer(step, response)
+        except ConflictError:
+            if not session.lease_taken_since(sent):
+                raise
+        response = await http.request(step.method, step.path, **session.request_args(step))
+        return session.answer(step, response)
 
     async def telemetry(
         self, open_timeout_s: float = 10.0, axes: list[str] | None = None

@@ -270,3 +270,30 @@ def test_an_axis_view_and_a_coordinated_move_on_a_two_axis_console(xy_server: Se
         assert {s["axis"] for s in only_y} == {"y"}
         y.close()  # a view closes nothing
         assert console.health()["status"] == "ok"
+
+
+def test_two_axes_of_one_async_client_take_the_lease_with_their_first_moves_at_once(
+    xy_server: Server,
+) -> None:
+    """Both first moves go out before either answer (no lease token yet): the server gives the
+    lease to one and refuses the other, "another console has control", though that console is
+    the same client. The IOC's grid scan failed so (and, before its refusals toggled DMOV,
+    hung). The refused one is sent again with the lease its twin took."""
+
+    async def session() -> list[dict[str, Any]]:
+        async with AsyncConsoleClient(xy_server.base_url, client_id="xy-async") as client:
+            x, y = client.axis("x"), client.axis("y")
+            moves = await asyncio.gather(
+                x.move(target_um=60.0, wait=False), y.move(target_um=30.0, wait=False)
+            )
+            for view, accepted in zip((x, y), moves, strict=True):
+                while (await view.move_status(accepted["move_id"]))["status"] in (
+                    "queued",
+                    "moving",
+                ):
+                    await asyncio.sleep(0.05)
+            return [await v.move_status(m["move_id"]) for v, m in zip((x, y), moves, strict=True)]
+
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        records = pool.submit(asyncio.run, session()).result(timeout=60)
+    assert [r["status"] for r in records] == ["settled", "settled"], records
