@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -67,8 +68,14 @@ def operator(secured: Server) -> Iterator[httpx.Client]:
         state = get_state(client)
         if state["mode"] in ("estop", "fault"):
             assert client.post("/reset").status_code == 202
-        wait_for_state(client, lambda s: s["mode"] in ("idle", "holding"), 10.0, "at rest")
-        response = client.patch("/config", json={"controller": "hybrid"})
+        # The default controller back, at rest: a table holding re-trims (precision) when it
+        # drifts out of the tolerance, and a change of controller then is refused (409).
+        deadline = time.monotonic() + 10.0
+        while True:
+            wait_for_state(client, lambda s: s["mode"] in ("idle", "holding"), 10.0, "at rest")
+            response = client.patch("/config", json={"controller": "hybrid"})
+            if response.status_code != 409 or time.monotonic() > deadline:
+                break
         assert response.status_code == 200, response.text
         yield client
 

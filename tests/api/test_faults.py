@@ -14,6 +14,7 @@ from tests.api.conftest import (
     get_state,
     move,
     move_and_settle,
+    wait_for_move,
     wait_for_state,
 )
 
@@ -81,7 +82,9 @@ def test_other_faults_stop_a_move_and_name_themselves(
         assert api.post("/sim/faults", json={"fault": fault}).status_code == 202
         state = wait_for_state(api, _faulted, 1.0, "faulted with the VCM at zero")
         assert words in state["fault"].lower()
-        record = api.get(f"/moves/{moving}").json()
+        # The record follows the loop's events, which may trail the state it publishes by a
+        # few ms on a busy host (once in CI: "moving" right after /state showed the fault).
+        record = wait_for_move(api, moving, timeout_s=2.0)
         assert record["status"] == "failed" and words in record["reason"].lower(), record
     finally:
         assert api.delete("/sim/faults").status_code == 200

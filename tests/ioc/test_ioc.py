@@ -412,8 +412,11 @@ def test_extra_pvs_and_the_record_fields_a_client_reads(ioc: Ioc, api: httpx.Cli
     from caproto.sync.client import read, write
 
     _at_rest(api)
-    mode = _text(read(f"{PREFIX}x:MODE", repeater=False).data)
-    assert mode in ("idle", "holding")
+    # :MODE follows the console's state by a poll (after a stop, "stopping" for a moment)
+    deadline = time.monotonic() + 2.0
+    while (mode := _text(read(f"{PREFIX}x:MODE", repeater=False).data)) not in ("idle", "holding"):
+        assert time.monotonic() < deadline, mode
+        time.sleep(0.05)
     assert _text(read(f"{PREFIX}x:FAULT", repeater=False).data) == ""
     for field, value in (("MRES", 0.00001), ("PREC", 3), ("RDBD", 0.01), ("DHLM", 485.0)):
         assert read(f"{PREFIX}x.{field}", repeater=False).data[0] == pytest.approx(value), field
