@@ -10,7 +10,7 @@
 #
 # The suite runs in PIEZO_TEST_WORKERS processes (default: one per core; each takes the next
 # test from its share, longest files first, and from the other's when done), then the tests
-# marked solo one at a time (a board on its own clock) with the compose demo's test beside them.
+# marked solo one at a time (a board on its own clock), then the compose demo's test alone.
 # Arguments go to pytest instead, in the same workers (bash scripts/test.sh tests/sim).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -38,23 +38,20 @@ else
     .venv/bin/python -m pytest "${parallel[@]}" -m "not docker and not solo"
     status=$?
     echo "== took $((SECONDS - phase)) s"; phase=$SECONDS
-    # Then two at once. The tests marked solo judge the host by its lateness (a board on its
-    # own clock): beside the parallel suite's consoles and browsers (more than two CPU hogs'
-    # worth) the lateness would be the other workers'. Their board and loop run at real-time
-    # priority, so the compose demo beside them (its image build, then its containers at
-    # normal priority, which must bear two CPU hogs anyway) takes only what they leave.
-    echo "== pytest, the solo tests one at a time, and beside them the compose demo"
-    compose_log=$(mktemp)
-    .venv/bin/python -m pytest -m docker -p no:cacheprovider >"$compose_log" 2>&1 &
-    compose_pid=$!
+    # Tests that judge the host by its lateness (a board on its own clock): beside the
+    # parallel suite's consoles and browsers (more than two CPU hogs' worth) the lateness
+    # would be the other workers'.
+    echo "== pytest, the solo tests, one at a time"
     .venv/bin/python -m pytest -m solo -p no:cacheprovider
     solo_status=$?
-    echo "== the solo tests took $((SECONDS - phase)) s"
-    wait "$compose_pid"
+    echo "== took $((SECONDS - phase)) s"; phase=$SECONDS
+    # The compose demo's test alone, after the rest: its containers' loops run at normal
+    # priority (the container is refused SCHED_FIFO), and beside the parallel suite's own
+    # consoles at real-time priority the machine paused them for over 200 ms.
+    echo "== pytest, the compose demo alone"
+    .venv/bin/python -m pytest -m docker -p no:cacheprovider
     docker_status=$?
-    echo "== the compose demo's test (took $((SECONDS - phase)) s with the wait):"
-    cat "$compose_log"
-    rm -f "$compose_log"
+    echo "== took $((SECONDS - phase)) s"
     for s in $solo_status $docker_status; do
         [ "$status" -eq 0 ] && status=$s
     done
