@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import math
 import os
 import re
 import signal
@@ -190,13 +191,13 @@ def _figures(records: list[dict[str, Any]], faults: list[str]) -> dict[str, Any]
                     "had_s": record.get("had_s"),  # until the next move was sent
                 }
             )
-    arr = np.array(settle) if settle else np.array([np.nan])
+    arr = np.array(settle)
     return {
         "moves": len(records),
         "settled_within_1_5_s": settled,
         "settled_share": settled / max(len(records), 1),
-        "settle_p50_s": float(np.nanmedian(arr)),
-        "settle_p95_s": float(np.nanpercentile(arr, 95)),
+        "settle_p50_s": float(np.median(arr)) if settle else math.nan,
+        "settle_p95_s": float(np.percentile(arr, 95)) if settle else math.nan,
         "faults": len(faults),
         "fault_reasons": faults[:20],
         "misses": misses[:20],
@@ -413,6 +414,24 @@ def run_bench(
     }
 
 
+def _or_dash(value: float | None, spec: str) -> str:
+    """A figure, or "-" where there is none (a move refused or never answered has no target
+    in its record: the table of a 10-minute run with one failed at the end)."""
+    return "-" if value is None else format(value, spec)
+
+
+def miss_line(axis: str, miss: dict[str, Any]) -> str:
+    """One move that did not settle in time, as the table lists it."""
+    why = f" ({miss['reason']})" if miss["reason"] else ""
+    return (
+        f"  not settled in 1.5 s, {axis}: sent at {_or_dash(miss['sent_s'], '.2f')} s, "
+        f"the next {_or_dash(miss['had_s'], '.2f')} s later; "
+        f"{_or_dash(miss['start_um'], '.3f')} -> {_or_dash(miss['target_um'], '.3f')} um, "
+        f"{miss['status']}{why}, final error {_or_dash(miss['final_error_nm'], '.1f')} nm, "
+        f"{_or_dash(miss['pulses'], 'd')} pulses"
+    )
+
+
 def format_table(r: dict[str, Any]) -> str:
     rt = r["realtime"]
     lock = r.get("lockstep")
@@ -465,17 +484,7 @@ def format_table(r: dict[str, Any]) -> str:
     if rt["fault_reasons"]:
         lines.append(f"  faults: {rt['fault_reasons']}")
     for axis, x in rt.get("per_axis", {"": rt}).items():
-        for miss in x.get("misses", []):
-            why = f" ({miss['reason']})" if miss["reason"] else ""
-            error, had = miss["final_error_nm"], miss["had_s"]
-            sent = miss["sent_s"]
-            lines.append(
-                f"  not settled in 1.5 s, {axis}: sent at "
-                f"{'-' if sent is None else f'{sent:.2f}'} s, the next "
-                f"{'-' if had is None else f'{had:.2f}'} s later; {miss['start_um']} -> "
-                f"{miss['target_um']:.3f} um, {miss['status']}{why}, final error "
-                f"{'-' if error is None else f'{error:.1f}'} nm, {miss['pulses']} pulses"
-            )
+        lines += [miss_line(axis, miss) for miss in x.get("misses", [])]
     if st.get("error"):
         lines.append(f"  stall: NOT SHOWN: {st['error']}; set-up: {st}")
     elif st:

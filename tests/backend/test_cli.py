@@ -189,3 +189,16 @@ def test_bench_commission_prints_both_models_on_the_plants_asked_for() -> None:
         assert "error" not in x, (name, x)
         assert x["commissioned"]["moves"] == 5 and x["reference"]["moves"] == 5
         assert x["commissioned"]["settled_within_1_s"] == 1.0, (name, x["commissioned"])
+
+
+def test_bench_realtime_lists_a_move_that_was_refused_among_those_not_settled() -> None:
+    """A move the console refused (or never answered) has a record without a target: a
+    10-minute run on the compose demo with two CPU hogs ended in a TypeError there, its
+    figures lost."""
+    from backend.benchmarks.realtime import _figures, miss_line
+
+    refused = {"status": "refused", "metrics": None, "sent_s": 597.0, "had_s": None}
+    figures = _figures([refused], [])
+    assert figures["settled_within_1_5_s"] == 0 and len(figures["misses"]) == 1
+    line = miss_line("x", figures["misses"][0])
+    assert "sent at 597.00 s" in line and "- -> - um, refused" in line, line

@@ -166,6 +166,12 @@ def _position(api: httpx.Client, axis: str = "x") -> float:
     return float(api.get(f"/axes/{axis}/state").json()["position_um"])
 
 
+def _still(api: httpx.Client, axis: str = "x") -> float:
+    """The position 0.2 s after now (a caller compares it with one before)."""
+    time.sleep(0.2)
+    return _position(api, axis)
+
+
 def _at_rest(api: httpx.Client, axis: str = "x") -> None:
     deadline = time.monotonic() + 10.0
     while time.monotonic() < deadline:
@@ -373,9 +379,15 @@ def test_a_move_the_console_refuses_fails_the_clients_move_at_once(
     from caproto.sync.client import read, write
 
     _at_rest(api)
-    before, moves = _position(api), _move_count(api)
+    moves = _move_count(api)
     write(f"{PREFIX}ESTOP", 1, notify=True, repeater=False)
     try:
+        # The drives at zero, a table that was holding springs back its presliding (1.3 um
+        # once): where it comes to rest is where nothing may move it from.
+        before, deadline = _position(api), time.monotonic() + 5.0
+        while abs((now := _still(api)) - before) > TOLERANCE_UM:
+            assert time.monotonic() < deadline, f"still moving e-stopped: {before} -> {now} um"
+            before = now
         started = time.monotonic()
         with pytest.raises(FailedStatus):
             run_engine(bps.mv(ophyd_motors["x"], before + 20.0))
