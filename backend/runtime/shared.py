@@ -194,7 +194,11 @@ class AxisShared:
     # --- the state (loop writes) ---------------------------------------------------------------
     def begin_write(self) -> np.ndarray:
         s = self._state
-        s[S.VERSION] += 1.0
+        # Odd while a write is under way, whatever the last writer left: a loop killed in the
+        # middle of one left it odd, and counting on from there made its replacement's writes
+        # even (read as consistent half-written: mode fault, no fault text) and its rest odd
+        # (every read waited out READ_PATIENCE_S for the copy before).
+        s[S.VERSION] = 2.0 * (s[S.VERSION] // 2.0) + 1.0
         return s
 
     def end_write(self) -> None:

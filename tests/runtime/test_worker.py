@@ -4,6 +4,7 @@ loop reads them, over the simulated stage and real shared memory and pipes."""
 from __future__ import annotations
 
 import multiprocessing as mp
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
@@ -16,7 +17,7 @@ from backend.hardware.sim_stage import SimulatedStage
 from backend.records import Mode
 from backend.runtime import commands as cmd
 from backend.runtime.servo import Servo
-from backend.runtime.shared import AxisShared, S
+from backend.runtime.shared import READ_PATIENCE_S, AxisShared, S
 from backend.runtime.worker import LoopSpec, Ready, StageSpec, _Clock, _Outbox
 
 
@@ -114,6 +115,33 @@ def test_a_jog_sent_before_a_stop_in_the_same_tick_never_starts(loop: Loop) -> N
         loop.tick()
     assert loop.clock.servo.mode is not Mode.JOGGING
     assert abs(loop.clock.servo.position_m - at) < 0.1e-6
+
+
+def test_a_loop_killed_in_the_middle_of_a_write_leaves_its_replacement_readable() -> None:
+    """SIGKILL mid-write left the block's version odd; the next loop's writes then came out
+    even while under way, and a state read right after the restart had mode fault with no
+    fault text (1 run in 13 of the loop-safety tests with two CPU hogs)."""
+    shared = AxisShared.create("worker-torn")
+    try:
+        block = shared.begin_write()  # the killed loop's last whole sample, read by the console
+        block[S.MODE] = Mode.ROUGH.code
+        shared.write_text(None)
+        shared.end_write()
+        assert shared.read().mode is Mode.ROUGH
+        block = shared.begin_write()  # then one begun, never ended
+        reason = "control loop process killed by SIGKILL"
+        block = shared.begin_write()  # its replacement, latched
+        block[S.MODE] = Mode.FAULT.code
+        half = shared.read()  # mid-write: the copy before, never this one half done
+        assert (half.mode, half.fault) != (Mode.FAULT, None), half
+        shared.write_text(reason)
+        shared.end_write()
+        started = time.monotonic()
+        view = shared.read()
+        assert (view.mode, view.fault) == (Mode.FAULT, reason)
+        assert time.monotonic() - started < READ_PATIENCE_S / 2, "the read waited for a writer"
+    finally:
+        shared.close()
 
 
 def test_a_replacement_loop_shows_its_latched_fault_before_it_says_it_runs() -> None:
