@@ -316,7 +316,9 @@ def test_a_stop_right_after_a_put_ends_that_move_though_the_loop_reads_both_in_o
                 time.sleep(0.001)
             write(f"{PREFIX}x.STOP", 1, notify=True, repeater=False)
         finally:
-            os.kill(pid, signal.SIGCONT)
+            # The watchdog may have replaced the held loop already (then the trial is again).
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
         with pytest.raises(Exception, match=r"(?i)fail|alarm"):
             status.wait(10)
         if api.get("/axes/x/diagnostics").json()["loop_restarts"] == restarts:
