@@ -30,6 +30,7 @@ import copy
 import csv
 import io
 import json
+import threading
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Generator, Iterator
 from dataclasses import dataclass
@@ -172,6 +173,8 @@ class _Session:
         self.token = token
         self.client_id = client_id
         self.lease_token: str | None = None
+        self.sync_gate = threading.Lock()  # see gated(); one each for the two kinds of client
+        self.async_gate = asyncio.Lock()
         self.headers = {"X-Client-Id": client_id}
         if token is not None:
             self.headers["Authorization"] = f"Bearer {token}"
@@ -200,12 +203,17 @@ class _Session:
             self.lease_token = data["lease_token"]
         return data
 
-    def lease_taken_since(self, sent: str | None) -> bool:
-        """A command refused (409) went without a lease token that another call of this client
-        took meanwhile: sent again with it, it is this client's. Two axes of one IOC sent
-        their first moves at once; the one that lost the race to the lease was refused as
-        "another console has control", by its own client."""
-        return sent is None and self.lease_token is not None
+    def gated(self, request: _Request) -> bool:
+        """Whether this request waits its turn at the lease gate: a command (it may take the
+        lease) while this client holds no token. Two axes of one IOC sent their first moves at
+        once, both without a token; the server gave the lease to one and refused the other as
+        "another console has control", by its own client. One at a time, the second goes with
+        the token the first brought back. Never a stop or an e-stop: they wait for nothing."""
+        return (
+            self.lease_token is None
+            and request.method != "GET"
+            and not request.path.endswith(("/stop", "/estop"))
+        )
 
     def unreachable(self, exc: Exception) -> ConsoleError:
         return ConsoleError(f"cannot reach the console at {self.api_url}: {exc}")
@@ -648,13 +656,10 @@ class ConsoleClient(_Calls):
 
     def _send(self, step: _Request) -> Any:
         session = self._session
-        sent = session.lease_token
-        response = self._http.request(step.method, step.path, **session.request_args(step))
-        try:
-            return session.answer(step, response)
-        except ConflictError:
-            if not session.lease_taken_since(sent):
-                raise
+        if session.gated(step):
+            with session.sync_gate:
+                response = self._http.request(step.method, step.path, **session.request_args(step))
+                return session.answer(step, response)
         response = self._http.request(step.method, step.path, **session.request_args(step))
         return session.answer(step, response)
 
@@ -727,14 +732,11 @@ class AsyncConsoleClient(_Calls):
 
     async def _send(self, step: _Request) -> Any:
         session = self._session
-        sent = session.lease_token
         http = self._http
-        response = await http.request(step.method, step.path, **session.request_args(step))
-        try:
-            return session.answer(step, response)
-        except ConflictError:
-            if not session.lease_taken_since(sent):
-                raise
+        if session.gated(step):
+            async with session.async_gate:
+                response = await http.request(step.method, step.path, **session.request_args(step))
+                return session.answer(step, response)
         response = await http.request(step.method, step.path, **session.request_args(step))
         return session.answer(step, response)
 

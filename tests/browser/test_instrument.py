@@ -343,6 +343,8 @@ def test_diagnostics_show_the_loop_the_clients_and_the_audit_log(
     p50, p99, worst = (float(v) for v in lag.split(" / "))
     assert 0.0 <= p50 <= p99 <= worst, lag
     assert "running" in row.locator("td").nth(4).inner_text()
+    # "-" until the page's first diagnostics poll has answered (read as "-" in CI)
+    expect(c.testid("telemetry-clients")).to_have_text(re.compile(r"^\d+"))
     clients = c.text("telemetry-clients")
     assert int(clients.split()[0]) >= 1, clients
     audit = c.testid("audit-table").locator("tbody")

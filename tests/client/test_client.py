@@ -278,7 +278,9 @@ def test_two_axes_of_one_async_client_take_the_lease_with_their_first_moves_at_o
     """Both first moves go out before either answer (no lease token yet): the server gives the
     lease to one and refuses the other, "another console has control", though that console is
     the same client. The IOC's grid scan failed so (and, before its refusals toggled DMOV,
-    hung). The refused one is sent again with the lease its twin took."""
+    hung). A command sent while the client holds no token waits for the one before it, and
+    goes with the token that brought back. (A retry after the refusal lost in CI when the
+    refusal's answer came back before the grant's.)"""
 
     async def session() -> list[dict[str, Any]]:
         async with AsyncConsoleClient(xy_server.base_url, client_id="xy-async") as client:
