@@ -392,7 +392,7 @@ def test_a_move_the_console_refuses_fails_the_clients_move_at_once(
             before = now
         started = time.monotonic()
         with pytest.raises(FailedStatus):
-            run_engine(bps.mv(ophyd_motors["x"], before + 20.0))
+            run_engine(bps.mv(ophyd_motors["x"], before + (20.0 if before < 240.0 else -20.0)))
         assert time.monotonic() - started < 10.0
         rbv = read(f"{PREFIX}x.RBV", data_type="time", repeater=False)
         assert int(rbv.metadata.severity) == 2, rbv.metadata  # MAJOR
