@@ -36,6 +36,16 @@ DEFAULT_WATCHDOG_S = 0.25
 RING = 256  # readings the board keeps for a late console
 READINGS = pr.MAX_READINGS
 DEFAULT_SPIKE_M = 50e-6
+# A real board's clock never waits for its host; this one runs on the host, and when the host
+# does not run it (a VM's vCPU taken away, a busy machine and no real-time priority) it wakes up
+# behind its own deadlines. Playing the ticks it missed all at once would play them on the plan
+# that was in force before the stall, as if the console had been late by the whole stall, though
+# the console was usually stopped with it: seen as "commands reach the board too late" faults
+# on CI hosts with heavy steal (reproduced by freezing the emulator and the loop together 15 ms
+# in every 25). So the emulator catches up at most OWN_STALL_S and holds its clock for the rest,
+# counting each hold: the console's lateness with the emulator on time (the console alone
+# frozen, replies delayed) is played exactly as before.
+OWN_STALL_S = 0.002
 
 # Injected faults the board itself detects and reports, with the status bit each sets.
 STATUS_OF = {
@@ -86,6 +96,8 @@ class BoardCounters:
     watchdog_trips: int = 0
     horizon_trips: int = 0
     version_refused: int = 0
+    clock_holds: int = 0  # the emulator woke more than OWN_STALL_S behind its clock
+    clock_held_s: float = 0.0  # board time not played because of them
 
 
 @dataclass
@@ -195,13 +207,15 @@ class Board:
         if self.realtime:
             if self._next_tick is None:
                 self._next_tick = now + TICK_S  # the end of tick 0
-            steps = 0
-            while self._next_tick <= now and steps < 100:
+            behind = now - self._next_tick
+            if behind > OWN_STALL_S:  # the host did not run the emulator: hold its clock
+                held = behind - OWN_STALL_S
+                self._next_tick += held
+                self.counters.clock_holds += 1
+                self.counters.clock_held_s += held
+            while self._next_tick <= now:
                 self.play()
                 self._next_tick += TICK_S
-                steps += 1
-            if self._next_tick <= now:  # too far behind: drop the backlog, not the clock
-                self._next_tick = now + TICK_S
 
     def next_deadline(self, now: float) -> float:
         deadline = now + 0.01
@@ -640,7 +654,8 @@ def run(
     print(
         f"piezo-console emulator: stopped after {c.frames} frames ({c.exchanges} exchanges, "
         f"{c.repeats} repeats, {c.bad_frames} bad, {c.watchdog_trips} watchdog trips, "
-        f"{c.horizon_trips} horizon trips)",
+        f"{c.horizon_trips} horizon trips); its clock held {c.clock_holds} times for "
+        f"{c.clock_held_s * 1e3:.0f} ms in all (the host did not run it)",
         flush=True,
     )
     return 0

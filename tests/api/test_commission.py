@@ -252,7 +252,9 @@ def test_commissioning_a_board_on_its_own_clock_over_tcp_ends_done(
         before = console.commission_status()
         assert before["state"] == "none" and before["model"] == "nominal", before
         job = console.commission(wait=True, timeout_s=FULL_RUN_TIMEOUT_S)
-        assert job["state"] == "done", job["message"]
+        d = console.diagnostics()
+        host = {k: d[k] for k in ("realtime_text", "lag_p99_ms", "lag_max_ms", "overruns")}
+        assert job["state"] == "done", f"{job['message']}\nhost: {host}"
         assert job["client"] == CLIENT_ID and job["finished"] >= job["started"], job
         assert console.state()["mode"] != "commissioning"
         _assert_profile(server, job, f"the stage at {emulator.tcp_url}")

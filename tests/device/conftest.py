@@ -3,10 +3,12 @@
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import numpy as np
 import pytest
 
 from backend.benchmarks.harness import Emulator, stopping
@@ -71,8 +73,24 @@ class Console:
     def settle(self, target_m: float) -> MoveRecord:
         record = self.move(target_m)
         wait_for(lambda: record.finished, 20, "finished")
-        assert record.status == "settled", record
+        assert record.status == "settled", f"{record}\n{self.timing()}"
         return record
+
+    def timing(self) -> str:
+        """How the host kept time for this axis, last in a failure's message (CI shows a
+        failure's head and tail): the loop's priority and lateness, the plan depths played."""
+        state, link, ready = self.axis.state(), self.axis.link or {}, self.axis.ready
+        depths = link.get("horizon_depths") or {}
+        played = sum(depths.values()) or 1
+        beyond = {n: sum(v for k, v in depths.items() if k > n) / played for n in (3, 8)}
+        lags = self.axis.shared.lags()
+        lag = f"{np.percentile(lags, 99) * 1e3:.2f}" if lags.size else "-"
+        return (
+            f"host: loop {ready.realtime_text if ready else '-'}; lateness p99 {lag} ms, "
+            f"overruns {state.overruns}, max batch {state.max_batch}; plans played over 3 "
+            f"ticks old {beyond[3]:.1%}, over 8 {beyond[8]:.1%}, deepest "
+            f"{max(depths, default=0)}; link rtt p99 {link.get('rtt_p99_ms', math.nan):.2f} ms"
+        )
 
     def link(self) -> dict[str, Any]:
         """The board's link counters, as the loop last sent them (every 0.5 s)."""

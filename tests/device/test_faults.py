@@ -3,7 +3,9 @@ mode with both drives at zero and the reason named; the console reconnects after
 
 from __future__ import annotations
 
+import contextlib
 import os
+import re
 import signal
 import threading
 import time
@@ -175,3 +177,45 @@ def test_a_realtime_board_plays_the_plan_through_a_late_host_and_the_moves_settl
     depths = c.link()["horizon_depths"]
     assert max(depths) >= 25, depths  # the board played predictions that far ahead
     assert c.axis.loop.restarts == 0  # 30 ms is not a hang
+
+
+@pytest.mark.solo
+def test_a_host_that_stops_the_board_and_the_console_together_faults_no_move(
+    start_emulator: Callable[..., Emulator], console: Callable[..., Console]
+) -> None:
+    """A virtual machine whose vCPUs are taken away (steal) stops the emulated board and the
+    console together: here both frozen 15 ms in every 25. The board does not play the ticks it
+    slept through on the old plan (a real board never sleeps), it holds its clock and says so,
+    and every move settles. Before, 4 of these 5 moves failed: "commands reach the board too
+    late: ... predictions over 8 ticks old" (the fault CI hosts showed)."""
+    emulator = start_emulator("--realtime")
+    c = console(emulator.tcp_url)
+    pids = [c.axis.loop.pid, emulator.proc.pid]
+    assert None not in pids
+    done = threading.Event()
+
+    def steal() -> None:
+        with contextlib.suppress(PermissionError):  # exact stalls where the host allows
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(90))
+        while not done.wait(0.010):
+            for pid in pids:
+                os.kill(pid, signal.SIGSTOP)
+            time.sleep(0.015)
+            for pid in pids:
+                os.kill(pid, signal.SIGCONT)
+
+    stealer = threading.Thread(target=steal, daemon=True)
+    stealer.start()
+    try:
+        for target_m in (300e-6, 120e-6, 121.23e-6, 400e-6, 50e-6):
+            c.settle(target_m)
+    finally:
+        done.set()
+        stealer.join(2.0)
+        for pid in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+    assert c.axis.loop.restarts == 0
+    said = emulator.stop()
+    held = re.search(r"its clock held (\d+) times for (\d+) ms", said)
+    assert held is not None and int(held.group(1)) > 0, said[-500:]

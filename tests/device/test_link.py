@@ -20,7 +20,9 @@ from backend.hardware.device import (
     DeviceStage,
     transport_for,
 )
+from backend.hardware.emulator import Board
 from backend.hardware.stage import DrivePlan, StageFault
+from sim import StageParams
 from tests.device.conftest import Console, Emulator, drive
 
 pytestmark = pytest.mark.timeout(60)
@@ -287,3 +289,23 @@ def test_a_console_without_real_time_priority_plans_further_ahead(
     record = plain.settle(200e-6)
     assert record.status == "settled"
     assert plain.link()["horizon_ticks"] == TCP_HORIZON_TICKS_UNPRIORITISED
+
+
+def test_a_board_the_host_did_not_run_holds_its_clock_instead_of_playing_the_stall() -> None:
+    """The emulator woken 30 ms late (its host did not run it) plays the 2 ms it may catch up
+    and holds its clock for the rest, counted: the ticks it slept through are not played on the
+    plan of before the stall, as if the console had been that late."""
+    board = Board(StageParams(), realtime=True)
+    t0 = 100.0
+    board.poll(t0)
+    for k in range(1, 11):  # on time: a tick each millisecond
+        board.poll(t0 + k * 1e-3 + 1e-4)
+    assert board.tick == 10 and board.counters.clock_holds == 0
+    late = t0 + 10.1e-3 + 30e-3
+    board.poll(late)
+    caught_up = board.tick - 10
+    assert 2 <= caught_up <= 3  # the 30 it slept through would have been played before
+    assert board.counters.clock_holds == 1
+    assert board.counters.clock_held_s == pytest.approx(28e-3, abs=1.01e-3)
+    board.poll(late + 1.5e-3)  # and on time again from there: a tick a millisecond
+    assert 1 <= board.tick - 10 - caught_up <= 2 and board.counters.clock_holds == 1

@@ -233,10 +233,11 @@ def fault_evidence(console: ConsoleClient) -> str:
     the 1 ms samples around the first that left the target's neighbourhood or the sensor."""
     lines = []
     try:
-        lines.append(f"diagnostics: {json.dumps(console.diagnostics())}")
+        # Last in the message: a CI report keeps a failure's head and tail.
+        last = [f"diagnostics: {json.dumps(console.diagnostics())}", f"state: {console.state()}"]
         run = console.latest_run(timeout_s=5)
         if run is None:
-            return "\n".join([*lines, "no run recorded"])
+            return "\n".join([*lines, "no run recorded", *last])
         t = console.run_telemetry(run["run_id"])
     except ConsoleError as exc:
         return "\n".join([*lines, f"no evidence: {exc}"])
@@ -253,7 +254,7 @@ def fault_evidence(console: ConsoleClient) -> str:
     lines.append("  ".join(names))
     for i in range(max(0, first - 60), min(len(position), first + 40)):
         lines.append("  ".join(str(t[n][i]) for n in names))
-    return "\n".join(lines)
+    return "\n".join([*lines, *last])
 
 
 def wait_healthy(container: str, env: dict[str, str]) -> str:
