@@ -5,10 +5,12 @@ for and taken where the OS permits it; what was obtained is reported, never assu
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import gc
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 DEFAULT_PRIORITY = 50
@@ -28,6 +30,23 @@ def one_blas_thread() -> None:
     """This process's children (and this process, if numpy is not loaded yet) use one BLAS
     thread; a user's own setting is replaced: a clock's process never waits on a pool."""
     os.environ.update(ONE_BLAS_THREAD)
+
+
+@contextlib.contextmanager
+def one_blas_thread_for_children() -> Iterator[None]:
+    """One BLAS thread for the processes started inside this block only: this process's own
+    environment is as it was after (a server starting a loop keeps the user's setting for the
+    other programs it runs)."""
+    before = {name: os.environ.get(name) for name in ONE_BLAS_THREAD}
+    os.environ.update(ONE_BLAS_THREAD)
+    try:
+        yield
+    finally:
+        for name, value in before.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 @dataclass(frozen=True, slots=True)

@@ -200,8 +200,8 @@ class LoopProcess:
         self.ready = None
         self.failure = None
         self.shared.clear_heartbeat()
-        rtsched.one_blas_thread()  # the loop process inherits it
-        proc.start()
+        with rtsched.one_blas_thread_for_children():  # the loop process, not the server
+            proc.start()
         commands_rx.close()
         events_tx.close()
         self._proc, self._commands, self._events = proc, _Sender(commands_tx), events_rx

@@ -4,10 +4,12 @@ loop reads them, over the simulated stage and real shared memory and pipes."""
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
+from pathlib import Path
 
 import pytest
 
@@ -16,6 +18,7 @@ from backend.hardware import rtsched
 from backend.hardware.sim_stage import SimulatedStage
 from backend.records import Mode
 from backend.runtime import commands as cmd
+from backend.runtime.axis import Axis
 from backend.runtime.servo import Servo
 from backend.runtime.shared import READ_PATIENCE_S, AxisShared, S
 from backend.runtime.worker import LoopSpec, Ready, StageSpec, _Clock, _Outbox
@@ -179,3 +182,21 @@ def test_a_replacement_loop_shows_its_latched_fault_before_it_says_it_runs() -> 
     finally:
         stage.close()
         shared.close()
+
+
+def test_the_loop_process_gets_one_blas_thread_and_the_server_keeps_its_own_setting(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A loop at real-time priority never waits on a BLAS pool, so its process starts with one
+    BLAS thread; the server that started it keeps the user's setting (it used to be replaced
+    in the server's own environment on every loop start)."""
+    monkeypatch.setenv("OPENBLAS_NUM_THREADS", "4")
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    axis = Axis("x", StageSpec(), cmd.ServoConfig(-5e-6, 485e-6), (-10e-6, 490e-6), None)
+    axis.start()
+    try:
+        environ = Path(f"/proc/{axis.loop.pid}/environ").read_bytes().split(b"\0")
+        assert b"OPENBLAS_NUM_THREADS=1" in environ and b"OMP_NUM_THREADS=1" in environ
+        assert os.environ["OPENBLAS_NUM_THREADS"] == "4" and "OMP_NUM_THREADS" not in os.environ
+    finally:
+        axis.close()
