@@ -397,8 +397,11 @@ def _serve(args: argparse.Namespace) -> int:
         )
     if not 0 <= args.port <= 65535:
         raise _UsageError(f"--port must be 0..65535, got {args.port}")
-    if args.horizon_ms is not None and not 1 <= args.horizon_ms <= 200:
-        raise _UsageError(f"--horizon-ms must be 1..200, got {args.horizon_ms}")
+    if args.horizon_ms is not None:
+        from backend.runtime.commands import HORIZON_MS
+
+        if problem := HORIZON_MS.problem("--horizon-ms", args.horizon_ms):
+            raise _UsageError(problem)
     if not 0 <= args.rt_priority <= 99:
         raise _UsageError(f"--rt-priority must be 0..99 (0: do not ask), got {args.rt_priority}")
     try:
@@ -640,8 +643,11 @@ def _bench_realtime(args: argparse.Namespace) -> int:
         raise _UsageError("--hogs must be 0..64 and --clients 0..200")
     if not 1 <= args.axes <= 8:
         raise _UsageError(f"--axes must be 1..8, got {args.axes}")
-    if args.horizon_ms is not None and not 1 <= args.horizon_ms <= 200:
-        raise _UsageError(f"--horizon-ms must be 1..200, got {args.horizon_ms}")
+    if args.horizon_ms is not None:
+        from backend.runtime.commands import HORIZON_MS
+
+        if problem := HORIZON_MS.problem("--horizon-ms", args.horizon_ms):
+            raise _UsageError(problem)
     if args.url is not None:
         from backend.benchmarks.realtime import run_against
 

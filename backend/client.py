@@ -42,12 +42,13 @@ import numpy as np
 import websockets
 import websockets.sync.client
 
+from backend.records import MoveStatus
+
 API_PREFIX = "/api/v1"
 DEFAULT_CLIENT_ID = "python-client"
 LEASE_HEADER = "X-Lease-Token"
 POLL_S = 0.02
-# Move statuses the server reports; only "settled" is success.
-RUNNING = ("queued", "moving")
+_RUNNING = frozenset(s for s in MoveStatus if s.running)  # only settled is success, once ended
 INTEGER_COLUMNS = ("seq",)
 TEXT_COLUMNS = ("mode",)
 
@@ -272,13 +273,14 @@ def _move_body(target_um: float | None, by_um: float | None) -> dict[str, float]
 def _finished(record: dict[str, Any]) -> bool:
     """A move is done when it left queued/moving and, if it settled, its metrics are in (the
     server computes them a fraction of a second after the move ends)."""
-    if record.get("status") in RUNNING:
+    status = record.get("status")
+    if status in _RUNNING:
         return False
-    return record.get("status") != "settled" or record.get("metrics") is not None
+    return status != MoveStatus.SETTLED or record.get("metrics") is not None
 
 
 def _result(record: dict[str, Any]) -> dict[str, Any]:
-    if record.get("status") != "settled":
+    if record.get("status") != MoveStatus.SETTLED:
         raise MoveFailed(record)
     metrics = dict(record["metrics"])
     metrics["move_id"] = record["move_id"]
@@ -445,7 +447,7 @@ class _Calls:
         while True:
             record = yield _Request("GET", f"/moves/{move_id}")
             if all(_finished(m) for m in record["axes"].values()):
-                if record["status"] != "settled":
+                if record["status"] != MoveStatus.SETTLED:
                     raise MoveFailed(record)
                 return dict(record)
             if time.monotonic() > deadline:

@@ -1,4 +1,5 @@
-"""The records the console's parts exchange: the mode of an axis and the telemetry sample.
+"""The records the console's parts exchange: the mode of an axis, a move's status and the
+telemetry sample.
 
 Defined once here and derived everywhere else: the control loop writes samples with these
 columns, the recorder stores them, the WebSocket hub sends them, the API documents them and the
@@ -48,6 +49,27 @@ class Mode(enum.StrEnum):
     def latched(self) -> bool:
         """Fault or e-stop: drives at zero until a reset."""
         return self in (Mode.FAULT, Mode.ESTOP)
+
+    @property
+    def tracking(self) -> bool:
+        """Driven to a target of its own, so that target less position is an error to show."""
+        return self in (Mode.ROUGH, Mode.PRECISION, Mode.HOLDING)
+
+
+class MoveStatus(enum.StrEnum):
+    """How a move stands, as the API, the store and the client spell it. Queued and moving are
+    under way; the rest are how it ended, and only settled is success."""
+
+    QUEUED = "queued"  # accepted, not yet started (a coordinated move before its tick)
+    MOVING = "moving"
+    SETTLED = "settled"
+    FAILED = "failed"  # a fault or an e-stop ended it
+    STOPPED = "stopped"
+    SUPERSEDED = "superseded"  # a newer move or a jog took the axis
+
+    @property
+    def running(self) -> bool:
+        return self in (MoveStatus.QUEUED, MoveStatus.MOVING)
 
 
 _MODES = tuple(Mode)

@@ -12,9 +12,9 @@ from pydantic import BaseModel, ConfigDict, Field, StringConstraints, model_vali
 from pydantic.json_schema import SkipJsonSchema
 
 from backend.records import Mode
+from backend.runtime.commands import JOG_SPEED_UM_S, SETTING_LIMITS
 
 STRICT = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
-MAX_JOG_UM_S = 5000.0
 # Positions are bounded by the axis's sensor, which the console knows only once it runs: the
 # app writes those bounds into the document (backend.api.app), and the service checks them
 # (with the soft limits, naming both).
@@ -91,19 +91,24 @@ class JogStep(BaseModel):
 class JogVelocity(BaseModel):
     model_config = STRICT
     velocity_um_s: float = Field(
-        ge=-MAX_JOG_UM_S,
-        le=MAX_JOG_UM_S,
+        ge=JOG_SPEED_UM_S.low,
+        le=JOG_SPEED_UM_S.high,
         description="continuous jog velocity, um/s; renew within 0.5 s; 0 stops",
     )
+
+
+def _setting(key: str) -> Any:
+    limit = SETTING_LIMITS[key]
+    return Field(None, ge=limit.low, le=limit.high, description=limit.unit)
 
 
 class ConfigPatch(BaseModel):
     model_config = STRICT
     soft_min_um: float | None = Field(None, description="um, within the sensor's range")
     soft_max_um: float | None = Field(None, description="um, within the sensor's range")
-    tolerance_nm: float | None = Field(None, ge=1.0, le=10_000.0)
-    move_timeout_s: float | None = Field(None, ge=0.5, le=120.0)
-    following_error_um: float | None = Field(None, ge=1.0, le=500.0)
+    tolerance_nm: float | None = _setting("tolerance_nm")
+    move_timeout_s: float | None = _setting("move_timeout_s")
+    following_error_um: float | None = _setting("following_error_um")
     controller: Literal["hybrid", "paper", "pid"] | None = None
     retention_max_mb: float | None = Field(
         None,
@@ -120,6 +125,20 @@ class ConfigPatch(BaseModel):
     )
 
 
+class ModeView(BaseModel):
+    mode: str
+    code: int = Field(description="the mode's code in telemetry arrays")
+    moving: bool = Field(description="the table is driven")
+    latched: bool = Field(description="drives at zero until a reset")
+    tracking: bool = Field(description="driven to a target of its own: its error is shown")
+
+
+class LimitView(BaseModel):
+    min: float
+    max: float
+    unit: str
+
+
 class ConfigView(BaseModel):
     soft_min_um: float
     soft_max_um: float
@@ -131,6 +150,9 @@ class ConfigView(BaseModel):
     sensor_max_um: float
     retention_max_mb: float | None = Field(description="MB of telemetry kept (null: no limit)")
     retention_max_days: float | None = Field(description="days telemetry is kept (null: no limit)")
+    limits: dict[str, LimitView] = Field(
+        description="the range each setting may take (the soft limits: the sensor's range)"
+    )
 
 
 class FaultRequest(BaseModel):

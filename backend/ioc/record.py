@@ -34,6 +34,7 @@ from caproto import AlarmSeverity, AlarmStatus, ChannelAlarm, ChannelType, SkipW
 from caproto.server import PVGroup, pvproperty
 
 from backend.client import ConsoleError
+from backend.records import Mode, MoveStatus
 
 if TYPE_CHECKING:
     from backend.ioc.server import ConsoleLink
@@ -66,8 +67,11 @@ MSTA_MINUS_LS = 1 << 13
 # Moving on another client's command (the page, a script): DMOV 0 while in these. Not
 # "stopping": a stop ends a motion, and one of ours has ended (its put done) before the table
 # has braked; counting the brake as a motion would toggle DMOV a second time.
-_MOVING_MODES = {"rough", "precision", "jogging", "commissioning"}
-_LATCHED_MODES = {"fault", "estop"}
+# Modes as the console spells them (records.Mode): driven towards a target of its own, or
+# any motion at all (a stop under way included), or latched (drives at zero until a reset).
+_MOVING_MODES = frozenset(m for m in Mode if m.moving and m is not Mode.STOPPING)
+_IN_MOTION = frozenset(m for m in Mode if m.moving)
+_LATCHED_MODES = frozenset(m for m in Mode if m.latched)
 
 
 class MoveRefused(Exception):  # noqa: N818 - what a CA client is told, as it reads
@@ -295,7 +299,7 @@ class AxisRecord(PVGroup):
             # The WebSocket's samples lag by tens of ms: after a move has ended, those still on
             # their way were taken while the table moved, and would put .RBV back on the
             # approach (0.47 um off, read after the put completed). Until a sample at rest.
-            if mode in _MOVING_MODES or mode == "stopping":
+            if mode in _IN_MOTION:
                 return
             self.settled_hold = False
         self.position_um = position_um
@@ -422,13 +426,13 @@ class AxisRecord(PVGroup):
                     await self.finish(f"the console was lost: {exc}", AlarmSeverity.INVALID_ALARM)
                 continue
             status = record["status"]
-            if status in ("queued", "moving") or move_id != self.move_id:
+            if status in (MoveStatus.QUEUED, MoveStatus.MOVING) or move_id != self.move_id:
                 continue
-            if status == "superseded":
+            if status == MoveStatus.SUPERSEDED:
                 continue  # a newer move of ours carries the motion on
-            if status == "settled":
+            if status == MoveStatus.SETTLED:
                 await self.finish(None, AlarmSeverity.NO_ALARM, record)
-            elif status == "stopped":
+            elif status == MoveStatus.STOPPED:
                 await self.finish(
                     f"move stopped: {record.get('reason')}", AlarmSeverity.MINOR_ALARM
                 )

@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 from typing import Any, Generic, Protocol, TypeVar
 
 from backend.control.model import NominalModel
-from backend.records import Mode
+from backend.records import Mode, MoveStatus
 from backend.runtime import commands as cmd
 from backend.runtime.loopproc import LoopProcess
 from backend.runtime.servo import um
@@ -30,7 +30,14 @@ from backend.runtime.worker import LoopSpec, Ready, StageSpec, StallReplay, Stat
 ANSWER_TIMEOUT_S = 2.0
 EXPERIMENT_TIMEOUT_S = 30.0  # the longest experiment of commissioning takes a few seconds
 MOVES_KEPT = 1000  # finished moves the registry remembers (the store keeps them all)
-RUNNING = ("queued", "moving")
+# A coordinated move is as its first axis in this order (settled only when every axis is).
+_GROUP_ORDER = (
+    MoveStatus.MOVING,
+    MoveStatus.QUEUED,
+    MoveStatus.FAILED,
+    MoveStatus.STOPPED,
+    MoveStatus.SUPERSEDED,
+)
 
 
 class NoAnswer(RuntimeError):  # noqa: N818 - a 503, as a client sees it
@@ -45,7 +52,7 @@ class MoveRecord:
     client: str
     received_mono: float
     received_wall: float
-    status: str = "queued"  # queued, moving, settled, superseded, stopped, failed
+    status: MoveStatus = MoveStatus.QUEUED
     start_m: float = math.nan
     start_seq: int = -1
     end_seq: int = -1
@@ -58,14 +65,14 @@ class MoveRecord:
 
     @property
     def finished(self) -> bool:
-        return self.status not in RUNNING
+        return not self.status.running
 
     def as_dict(self) -> dict[str, Any]:
         latency = self.actuated_mono - self.received_mono
         return {
             "move_id": self.move_id,
             "axis": self.axis,
-            "status": self.status,
+            "status": str(self.status),
             "target_um": um(self.target_m),
             "start_um": None if math.isnan(self.start_m) else um(self.start_m),
             "client": self.client,
@@ -266,7 +273,7 @@ class Axis:
         if isinstance(event, cmd.MoveStarted):
             record = self.moves.get(event.move_id)
             if record is not None:
-                record.status = "moving"
+                record.status = MoveStatus.MOVING
                 record.start_m = event.start_m
                 record.start_seq = event.start_seq
                 record.start_stage_s = event.stage_s
@@ -278,7 +285,7 @@ class Axis:
         elif isinstance(event, cmd.MoveEnded):
             record = self.moves.get(event.move_id)
             if record is not None:
-                record.status = event.status
+                record.status = MoveStatus(event.status)
                 record.reason = event.reason
                 record.end_seq = event.end_seq
                 record.end_stage_s = event.stage_s
@@ -300,7 +307,7 @@ class Axis:
         self.lost = reason
         for record in self.moves.recent(MOVES_KEPT):
             if not record.finished:
-                record.status = "failed"
+                record.status = MoveStatus.FAILED
                 record.reason = reason
                 record.end_seq = self.ring.next_seq
                 self._on_move_finished(record)
@@ -331,18 +338,14 @@ class MoveGroup:
     moves: dict[str, MoveRecord]
 
     @property
-    def status(self) -> str:
+    def status(self) -> MoveStatus:
         """queued or moving while any axis is; settled when every axis is; else how the
         first axis that did not settle ended (failed before stopped before superseded)."""
-        statuses = [m.status for m in self.moves.values()]
-        if "moving" in statuses:
-            return "moving"
-        if "queued" in statuses:
-            return "queued"
-        for status in ("failed", "stopped", "superseded"):
+        statuses = {m.status for m in self.moves.values()}
+        for status in _GROUP_ORDER:
             if status in statuses:
                 return status
-        return "settled"
+        return MoveStatus.SETTLED
 
     @property
     def finished(self) -> bool:
@@ -356,7 +359,7 @@ class MoveGroup:
         # From the common start to the last axis in position to the tolerance, each axis's
         # settle time counted from its own first tick (the same tick, give or take the spread).
         all_settled_s: float | None = None
-        if self.status == "settled" and spread_ms is not None:
+        if self.status is MoveStatus.SETTLED and spread_ms is not None:
             ends: list[float] = []
             for m in self.moves.values():
                 settle = (m.metrics or {}).get("settle_s")
@@ -368,7 +371,7 @@ class MoveGroup:
         reasons = [f"{name}: {m.reason}" for name, m in self.moves.items() if m.reason]
         return {
             "move_id": self.move_id,
-            "status": self.status,
+            "status": str(self.status),
             "client": self.client,
             "targets_um": {name: um(m.target_m) for name, m in self.moves.items()},
             "start_spread_ms": spread_ms,

@@ -12,10 +12,41 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from backend.records import Mode
+from backend.hardware.stage import MAX_HORIZON_TICKS, TICK_S
+from backend.records import Mode, MoveStatus
 
 LIMIT_SLACK_M = 1e-12  # limits are compared to the picometre: float noise is not a violation
 SOFT_MARGIN_M = 5e-6  # default soft limits: the sensor's range less 5 um at each end
+
+
+@dataclass(frozen=True, slots=True)
+class Limit:
+    """The range a setting may take, in the unit its name ends with."""
+
+    low: float
+    high: float
+    unit: str
+
+    def problem(self, key: str, value: float) -> str | None:
+        """None if allowed, else the error naming the key and the range."""
+        if self.low <= value <= self.high:
+            return None
+        return f"{key} must be {self.low:g}..{self.high:g} {self.unit}, got {value:g}"
+
+
+# The one table of an axis's settings' ranges (soft limits: the sensor's range instead). The
+# config file's loader, the API's request models and the page (which reads them from the API)
+# all take them from here; they once disagreed (a console.toml with move_timeout_s = 300 loaded,
+# and then the page refused every Apply).
+SETTING_LIMITS: dict[str, Limit] = {
+    "tolerance_nm": Limit(1.0, 10_000.0, "nm"),
+    "move_timeout_s": Limit(0.1, 600.0, "s"),
+    "following_error_um": Limit(1.0, 1000.0, "um"),
+}
+# A board's command horizon (console.toml's horizon_ms, serve's --horizon-ms): a plan a tick
+# long at least, the longest a board takes at most.
+HORIZON_MS = Limit(1, MAX_HORIZON_TICKS * TICK_S * 1e3, "ms")
+JOG_SPEED_UM_S = Limit(-5000.0, 5000.0, "um/s")  # a continuous jog, either way
 
 
 @dataclass(frozen=True, slots=True)
@@ -159,7 +190,7 @@ class MoveReleased:
 @dataclass(frozen=True, slots=True)
 class MoveEnded:
     move_id: str
-    status: str  # settled, superseded, stopped, failed
+    status: MoveStatus  # how it ended
     reason: str | None
     end_seq: int
     stage_s: float

@@ -25,6 +25,7 @@ from backend.control.model import NominalModel
 from backend.control.stage_profile import StageProfile, model_from_profile
 from backend.control.tunings import SWITCHING_TUNINGS
 from backend.hardware.stage import TICK_S, DrivePlan, Stage, StageFault
+from backend.records import MoveStatus
 from backend.runtime import commands as cmd
 from backend.runtime import tune
 from backend.runtime.servo import Servo
@@ -170,7 +171,7 @@ class LockstepBench:
                 self._servo_tick(servo)
                 ended = [e for e in events if isinstance(e, cmd.MoveEnded)]
                 if ended:
-                    if ended[0].status == "settled":
+                    if ended[0].status is MoveStatus.SETTLED:
                         took = (k + 1) * TICK_S
                     break
             times.append(took)

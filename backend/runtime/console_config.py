@@ -31,7 +31,7 @@ from backend.control.stage_profile import ProfileError, load_profile, model_from
 from backend.control.tunings import CONTROLLER_NAMES
 from backend.hardware.device import transport_for
 from backend.hardware.sim_stage import PlantError, load_plant
-from backend.runtime.commands import ServoConfig
+from backend.runtime.commands import HORIZON_MS, SETTING_LIMITS, ServoConfig
 from backend.runtime.worker import StageSpec
 
 AXIS_NAME = re.compile(r"[a-z][a-z0-9_]{0,15}")
@@ -45,13 +45,15 @@ AXIS_KEYS: dict[str, tuple[type | tuple[type, ...], str]] = {
     "seed": (int, "the simulated sensor's noise seed"),
     "horizon_ms": (
         int,
-        "ms of commands a board on its own clock gets ahead, 1..200 (default 50)",
+        f"ms of commands a board on its own clock gets ahead, {HORIZON_MS.low:g}.."
+        f"{HORIZON_MS.high:g} (default: the link's)",
     ),
     "soft_min_um": ((int, float), "um"),
     "soft_max_um": ((int, float), "um"),
-    "tolerance_nm": ((int, float), "nm, 1..10000"),
-    "move_timeout_s": ((int, float), "s, 0.1..600"),
-    "following_error_um": ((int, float), "um, 1..1000"),
+    **{
+        key: ((int, float), f"{limit.unit}, {limit.low:g}..{limit.high:g}")
+        for key, limit in SETTING_LIMITS.items()
+    },
     "controller": (str, " or ".join(CONTROLLER_NAMES)),
 }
 
@@ -100,8 +102,9 @@ class AxisSpec:
 
         if stage_url != "sim":
             check_stage_url(stage_url, key("stage"))
-        if horizon_ms is not None and not 1 <= horizon_ms <= 200:
-            raise ConfigError(f"{key('horizon_ms')} must be 1..200, got {horizon_ms}")
+        problem = None if horizon_ms is None else HORIZON_MS.problem(key("horizon_ms"), horizon_ms)
+        if problem is not None:
+            raise ConfigError(problem)
         try:
             params = load_plant(None if plant_path is None else str(plant_path))
         except PlantError as exc:
@@ -151,14 +154,15 @@ def _servo_config(
             f"{where}soft_min_um ({values['soft_min_m'] * 1e6:g}) must be below "
             f"soft_max_um ({values['soft_max_m'] * 1e6:g})"
         )
-    ranges = {
-        "tolerance_nm": (values["tolerance_m"] * 1e9, 1.0, 10_000.0),
-        "move_timeout_s": (values["move_timeout_s"], 0.1, 600.0),
-        "following_error_um": (values["following_error_m"] * 1e6, 1.0, 1000.0),
+    given = {
+        "tolerance_nm": values["tolerance_m"] * 1e9,
+        "move_timeout_s": values["move_timeout_s"],
+        "following_error_um": values["following_error_m"] * 1e6,
     }
-    for key, (value, low, high) in ranges.items():
-        if not low <= value <= high:
-            raise ConfigError(f"{where}{key} must be {low:g}..{high:g}, got {value:g}")
+    for key, value in given.items():
+        problem = SETTING_LIMITS[key].problem(f"{where}{key}", value)
+        if problem is not None:
+            raise ConfigError(problem)
     if values["controller"] not in CONTROLLER_NAMES:
         raise ConfigError(
             f"{where}controller must be one of {', '.join(CONTROLLER_NAMES)}, "

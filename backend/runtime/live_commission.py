@@ -22,7 +22,7 @@ from backend.control import commissioning as cm
 from backend.control.model import NominalModel
 from backend.control.stage_profile import model_from_profile
 from backend.hardware.stage import TICK_S
-from backend.records import Mode
+from backend.records import Mode, MoveStatus
 from backend.runtime.axis import Axis, NoAnswer
 from backend.runtime.commission import Commissioning, CommissioningStopped
 
@@ -93,13 +93,13 @@ class LiveBench:
             while not record.finished and time.monotonic() < deadline:
                 time.sleep(0.01)
             self._check("validation")
-            if record.status in ("stopped", "failed"):
+            if record.status in (MoveStatus.STOPPED, MoveStatus.FAILED):
                 raise CommissioningStopped(
                     f"commissioning stopped in validation: move {record.move_id} "
                     f"{record.status} ({record.reason})"
                 )
             took = 2.0 * window_s
-            if record.status == "settled":  # as in lockstep: start to "settled", stage time
+            if record.status is MoveStatus.SETTLED:  # as in lockstep: start to settled
                 took = record.end_stage_s - record.start_stage_s
             self.stage_s += min(took, window_s + 2.0)
             times.append(took if took <= window_s else 2.0 * window_s)

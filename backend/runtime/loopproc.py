@@ -15,9 +15,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
-import pickle
 import signal
-import struct
 import threading
 import time
 from collections.abc import Callable
@@ -28,6 +26,7 @@ from typing import Any
 from backend.hardware import rtsched
 from backend.hardware.stage import TICK_S
 from backend.runtime import commands as cmd
+from backend.runtime.pipe import PipeWriter
 from backend.runtime.shared import AxisShared
 from backend.runtime.worker import Failed, LoopSpec, Ready, main
 
@@ -98,48 +97,29 @@ class LoopStartError(RuntimeError):
 class _Sender:
     """Commands down the pipe, written at once by the caller without ever blocking (the lock
     is held only for a non-blocking write): what does not fit waits in a backlog that a flusher
-    thread writes as the loop reads. The framing is multiprocessing's, read with recv()."""
+    thread writes as the loop reads."""
 
     def __init__(self, conn: Connection) -> None:
-        self._conn = conn
-        self._fd = conn.fileno()
-        os.set_blocking(self._fd, False)
+        self._pipe = PipeWriter(conn)
         self._lock = threading.Lock()
-        self._backlog = bytearray()
         self.waiting = threading.Event()  # set while a backlog waits for the flusher
 
     def send(self, command: object) -> None:
-        data = pickle.dumps(command, protocol=pickle.HIGHEST_PROTOCOL)
         with self._lock:
-            self._backlog += struct.pack("!i", len(data))
-            self._backlog += data
-            self._write()
-            if self._backlog:
+            self._pipe.write(command)
+            if self._pipe.waiting:
                 self.waiting.set()
 
     def flush(self) -> bool:
         """Write what waits; True if anything still waits."""
         with self._lock:
-            self._write()
-            if not self._backlog:
+            left = self._pipe.flush()
+            if not left:
                 self.waiting.clear()
-            return bool(self._backlog)
-
-    def _write(self) -> None:
-        buf = self._backlog
-        while buf:
-            try:
-                written = os.write(self._fd, buf)
-            except BlockingIOError:
-                return
-            except OSError:
-                buf.clear()  # the loop process is gone: the watchdog replaces it
-                return
-            del buf[:written]
+            return left
 
     def close(self) -> None:
-        with contextlib.suppress(OSError):
-            self._conn.close()
+        self._pipe.close()
 
 
 class LoopProcess:

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from backend.records import Mode
+from backend.records import Mode, MoveStatus
 from backend.runtime import audit, runfiles
 from backend.runtime.axis import MoveRecord
 from backend.runtime.metrics import move_metrics
@@ -302,7 +302,7 @@ class Recorder:
         d = m.as_dict()
         # A finished move's window ends when it is declared finished, so the 200 ms tail rule
         # of a scenario window does not apply; settle_s is the start of the final in-band run.
-        if d["settle_s"] is None and move.status == "settled":
+        if d["settle_s"] is None and move.status is MoveStatus.SETTLED:
             err = np.abs(move.target_m - cols["position_um"] * 1e-6)
             bad = np.flatnonzero(err > tolerance * (1 + 1e-6))
             idx = 0 if bad.size == 0 else int(bad[-1]) + 1

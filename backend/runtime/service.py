@@ -22,6 +22,7 @@ from backend.records import Mode
 from backend.runtime import audit
 from backend.runtime.audit import AuditLog
 from backend.runtime.axis import Axis, MoveGroup, MoveRecord, MoveRegistry, NoAnswer
+from backend.runtime.commands import JOG_SPEED_UM_S, SETTING_LIMITS
 from backend.runtime.console_config import AxisSpec
 from backend.runtime.lease import Caller, ControlLease, Refused
 from backend.runtime.live_commission import CommissionJob
@@ -31,7 +32,6 @@ from backend.runtime.servo import um
 from backend.runtime.store import AuditQuery, MoveQuery, RunQuery, StoreSpec
 from backend.runtime.worker import Ready
 
-MAX_JOG_SPEED_M_S = 5e-3
 # A coordinated move starts this long after it is accepted, at the same tick on every axis:
 # time enough for the command to reach each loop process, on a busy machine too.
 COORDINATED_LEAD_S = 0.02
@@ -254,10 +254,9 @@ class ConsoleService:
     ) -> None:
         """Jog at velocity_um_s. since_halts (a hold's renewals): the axis's halt count when the
         hold began; a Stop or E-STOP from anyone since then ends the hold for good."""
-        if abs(velocity_um_s) > MAX_JOG_SPEED_M_S * 1e6:
-            raise InvalidInput(
-                "velocity_um_s", f"velocity_um_s must be within +/-{MAX_JOG_SPEED_M_S * 1e6:g} um/s"
-            )
+        problem = JOG_SPEED_UM_S.problem("velocity_um_s", velocity_um_s)
+        if problem is not None:
+            raise InvalidInput("velocity_um_s", problem)
         axis = self.axis(axis_name)
         if since_halts is not None and axis.halts != since_halts:
             raise JogEnded("a stop ended this jog: release and press again to jog")
@@ -425,6 +424,10 @@ class ConsoleService:
             "controller": c.controller,
             "sensor_min_um": um(axis.sensor_min_m),
             "sensor_max_um": um(axis.sensor_max_m),
+            "limits": {
+                key: {"min": limit.low, "max": limit.high, "unit": limit.unit}
+                for key, limit in SETTING_LIMITS.items()
+            },
         }
 
     def state(self, axis_name: str | None = None) -> dict[str, Any]:

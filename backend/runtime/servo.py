@@ -20,7 +20,7 @@ from backend.control import commissioning as cm
 from backend.control.controller import Controller, make_controller
 from backend.control.model import NominalModel
 from backend.hardware.stage import PERSISTENT, DrivePlan, Stage, StageFault, StageReading
-from backend.records import Mode
+from backend.records import Mode, MoveStatus
 from backend.runtime import commands as cmd
 from backend.runtime.supervisor import Supervisor
 from backend.runtime.telemetry import TelemetryRing
@@ -176,7 +176,7 @@ class Servo:
         return self._jog_velocity != 0.0
 
     def _estop(self) -> None:
-        self._finish_move("failed", "e-stop")
+        self._finish_move(MoveStatus.FAILED, "e-stop")
         self._end_jog()
         self._reset_cmd = None
         self._latch(Mode.ESTOP, "e-stop")
@@ -191,7 +191,7 @@ class Servo:
     def _enter_fault(self, reason: str) -> None:
         if self._experiment is not None:
             self._end_experiment(None, reason)
-        self._finish_move("failed", reason)
+        self._finish_move(MoveStatus.FAILED, reason)
         self._end_jog()
         self._latch(Mode.FAULT, reason)
         self._emit(cmd.Faulted(reason, self.time_s))
@@ -359,7 +359,9 @@ class Servo:
             self.controller.set_target(self.target_m, self.position_m, self.current_a)
 
     def _refuse_move(self, move_id: str, reason: str) -> None:
-        self._emit(cmd.MoveEnded(move_id, "failed", reason, self.ring.next_seq, self.time_s))
+        self._emit(
+            cmd.MoveEnded(move_id, MoveStatus.FAILED, reason, self.ring.next_seq, self.time_s)
+        )
 
     def _start_move(self, c: cmd.Move) -> None:
         if not self.config.within(c.target_m):
@@ -373,7 +375,7 @@ class Servo:
         if not math.isfinite(self.position_m):
             self._refuse_move(c.move_id, "no position reading")
             return
-        self._finish_move("superseded", f"superseded by move {c.move_id}")
+        self._finish_move(MoveStatus.SUPERSEDED, f"superseded by move {c.move_id}")
         self._end_jog()
         self._move_id = c.move_id
         self._move_start_m = self.position_m
@@ -395,7 +397,7 @@ class Servo:
         if self._jogging and velocity_m_s == self._jog_velocity:
             self._jog_deadline_s = self.time_s + JOG_DEADMAN_S
             return
-        self._finish_move("superseded", "continuous jog")
+        self._finish_move(MoveStatus.SUPERSEDED, "continuous jog")
         self._jog_velocity = velocity_m_s
         self._jog_deadline_s = self.time_s + JOG_DEADMAN_S
         self._recovering = False
@@ -426,7 +428,7 @@ class Servo:
 
     def _stop(self, reason: str) -> None:
         """Halt and hold: come to rest where the table can stop, within the soft limits."""
-        self._finish_move("stopped", reason)
+        self._finish_move(MoveStatus.STOPPED, reason)
         self._end_jog()
         if not math.isfinite(self.position_m):
             return
@@ -440,7 +442,7 @@ class Servo:
         self.mode = Mode.STOPPING
         self._drives_live = True
 
-    def _finish_move(self, status: str, reason: str | None = None) -> None:
+    def _finish_move(self, status: MoveStatus, reason: str | None = None) -> None:
         move_id = self._move_id
         if move_id is None:
             return
@@ -599,4 +601,4 @@ class Servo:
         within = abs(self.target_m - position) <= cfg.tolerance_m * IN_POSITION_SLACK
         self._in_position_ticks = self._in_position_ticks + 1 if within else 0
         if self._in_position_ticks >= self._settle_ticks:
-            self._finish_move("settled")
+            self._finish_move(MoveStatus.SETTLED)

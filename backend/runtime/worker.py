@@ -19,10 +19,8 @@ import contextlib
 import ctypes
 import math
 import os
-import pickle
 import select
 import signal
-import struct
 import time
 import traceback
 from dataclasses import dataclass
@@ -32,7 +30,9 @@ from typing import Any
 from backend.control.model import NominalModel
 from backend.hardware import rtsched
 from backend.hardware.stage import Stage
+from backend.records import MoveStatus
 from backend.runtime import commands as cmd
+from backend.runtime.pipe import PipeWriter
 from backend.runtime.servo import Servo
 from backend.runtime.shared import AxisShared, S
 
@@ -141,43 +141,17 @@ def _phase_correction(phase_s: float | None, tick_s: float) -> float:
     return -min(max(step, -PHASE_STEP_S), PHASE_STEP_S)
 
 
-class _Outbox:
-    """Events to the server on the pipe, written without blocking by the loop's own thread:
-    a second thread would hold the GIL at normal priority (an inversion that stalled the
-    loop for tens of ms), and a full pipe must never stop a tick. Bytes that do not fit wait
-    for the next flush. The framing is multiprocessing's, so the server reads with recv()."""
-
-    def __init__(self, conn: Connection) -> None:
-        self._conn = conn
-        self._fd = conn.fileno()
-        os.set_blocking(self._fd, False)
-        self._buf = bytearray()
+class _Outbox(PipeWriter):
+    """Events to the server on the pipe, each with the time it happened, written without
+    blocking by the loop's own thread: a second thread would hold the GIL at normal priority
+    (an inversion that stalled the loop for tens of ms), and a full pipe must never stop a
+    tick."""
 
     def put(self, event: object) -> None:
-        data = pickle.dumps((time.monotonic(), event), protocol=pickle.HIGHEST_PROTOCOL)
-        self._buf += struct.pack("!i", len(data))
-        self._buf += data
-        self.flush()
+        self.write((time.monotonic(), event))
 
-    def flush(self) -> None:
-        buf = self._buf
-        while buf:
-            try:
-                written = os.write(self._fd, buf)
-            except BlockingIOError:
-                return
-            except OSError:
-                buf.clear()  # the server is gone
-                return
-            del buf[:written]
-
-    def close(self, timeout_s: float = 1.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while self._buf and time.monotonic() < deadline:
-            self.flush()
-            time.sleep(0.001)
-        with contextlib.suppress(OSError):
-            self._conn.close()
+    def close(self, linger_s: float = 1.0) -> None:
+        super().close(linger_s)
 
 
 def main(spec: LoopSpec, commands: Connection, events: Connection) -> None:
@@ -372,7 +346,7 @@ class _Clock:
         self.outbox.put(
             cmd.MoveEnded(
                 move.move_id,
-                "stopped",
+                MoveStatus.STOPPED,
                 "stop (sent after this move, before it started)",
                 self.shared.ring.next_seq,
                 self.servo.time_s,
@@ -385,7 +359,7 @@ class _Clock:
             self.outbox.put(
                 cmd.MoveEnded(
                     move.move_id,
-                    "stopped",
+                    MoveStatus.STOPPED,
                     f"{why} before the move's start",
                     self.shared.ring.next_seq,
                     self.servo.time_s,

@@ -18,20 +18,22 @@ from typing import Any
 
 import viser
 
+from backend.records import Mode
 from backend.runtime.axis import Axis
 
 MAGNIFICATION = 100.0  # scene mm per stage mm
 FRAME_S = 1.0 / 15.0
 STEP_UM = 0.5  # 0.05 mm in the scene: well under a pixel
 MODE_COLOURS = {
-    "idle": (150, 150, 150),
-    "rough": (70, 130, 220),
-    "precision": (240, 160, 40),
-    "holding": (60, 180, 90),
-    "jogging": (120, 90, 220),
-    "stopping": (200, 200, 60),
-    "fault": (220, 50, 50),
-    "estop": (220, 0, 0),
+    Mode.IDLE: (150, 150, 150),
+    Mode.ROUGH: (70, 130, 220),
+    Mode.PRECISION: (240, 160, 40),
+    Mode.HOLDING: (60, 180, 90),
+    Mode.JOGGING: (120, 90, 220),
+    Mode.STOPPING: (200, 200, 60),
+    Mode.FAULT: (220, 50, 50),
+    Mode.ESTOP: (220, 0, 0),
+    Mode.COMMISSIONING: (200, 120, 200),
 }
 M = 1e-3  # scene units are metres; dimensions below in mm
 
@@ -79,7 +81,7 @@ class _StageView:
         )
         self.table = scene.add_box(
             f"{root}/table",
-            color=MODE_COLOURS["idle"],
+            color=MODE_COLOURS[Mode.IDLE],
             dimensions=(130 * M, 35 * M, 25 * M),
             position=(80 * M, y, 12.5 * M),
         )
@@ -126,7 +128,7 @@ class _StageView:
                 self.target.position = (145 * M + target_um * 1e-6 * MAGNIFICATION, y, 26 * M)
                 self.last_target_um = target_um
             if s.mode != self.last_mode:
-                self.table.color = MODE_COLOURS.get(s.mode, (150, 150, 150))
+                self.table.color = MODE_COLOURS[s.mode]
                 self.label.text = f"{self.axis.name}: {s.mode} - displacement x{MAGNIFICATION:g}"
                 self.last_mode = s.mode
 

@@ -16,8 +16,15 @@ const POINTS = WINDOW_S * 1000 / DECIMATE;
 const FRAME_MS = 40;          // plot redraw period: 25 frames a second
 // Modes in which the target is where the controller is taking the table, so an error against
 // it means something; in the others (idle, jogging, stopping, fault, estop) no error is shown.
-const TRACKING = new Set(["rough", "precision", "holding"]);
-const LATCHED = new Set(["fault", "estop"]);
+// The mode sets, as the console defines them (GET /modes, read before the axes are built).
+const TRACKING = new Set();
+const LATCHED = new Set();
+async function loadModes() {
+  for (const m of await api("GET", "/modes")) {
+    if (m.tracking) TRACKING.add(m.mode);
+    if (m.latched) LATCHED.add(m.mode);
+  }
+}
 
 const $ = (id) => document.getElementById(id);
 // Text written only when it changes: the readouts are redrawn 25 times a second, and an
@@ -484,6 +491,7 @@ async function connect() {
   const retry = () => { setTimeout(connect, backoff); backoff = Math.min(backoff * 2, 3000); };
   if (!axisNames.length) {
     try {
+      if (!LATCHED.size) await loadModes();
       buildAxes(await api("GET", "/axes"));
       if ($("message").dataset.kind === "token") say("");
     } catch (e) {
@@ -790,13 +798,15 @@ async function refreshDiagnostics() {
 }
 
 // --- settings: per axis, checked here and by the server -------------------------------------
-const FIELDS = {
-  soft_min_um: { min: null, max: null, unit: "µm" },
-  soft_max_um: { min: null, max: null, unit: "µm" },
-  tolerance_nm: { min: 1, max: 10000, unit: "nm" },
-  move_timeout_s: { min: 0.5, max: 120, unit: "s" },
-  following_error_um: { min: 1, max: 500, unit: "µm" },
-};
+// The ranges come with the axis's config (config.limits, the server's one table); the soft
+// limits lie within the sensor's range.
+const FIELDS = ["soft_min_um", "soft_max_um", "tolerance_nm", "move_timeout_s", "following_error_um"];
+const UNITS = { um: "µm" };
+function fieldRule(c, name) {
+  const limit = (c.limits || {})[name];
+  if (limit) return { min: limit.min, max: limit.max, unit: UNITS[limit.unit] || limit.unit };
+  return { min: c.sensor_min_um, max: c.sensor_max_um, unit: "µm" };
+}
 const form = $("settings-form");
 const field = (name) => form.elements.namedItem(name);
 const fieldError = (name, text) => {
@@ -815,17 +825,18 @@ function fillSettings(force) {
   if (!force && edited) return;
   edited = false;
   const c = a.info.config;
-  for (const name of Object.keys(FIELDS)) field(name).value = String(Number(c[name].toPrecision(10)));
+  for (const name of FIELDS) field(name).value = String(Number(c[name].toPrecision(10)));
   field("controller").value = c.controller;
-  for (const name of [...Object.keys(FIELDS), "controller"]) fieldError(name, "");
+  for (const name of [...FIELDS, "controller"]) fieldError(name, "");
   $("settings-range").textContent = `the sensor reads ${f.fixed(c.sensor_min_um, 1)} to ${f.fixed(c.sensor_max_um, 1)} µm; the soft limits must lie within it`;
 }
 function checkSettings(c) {
   const out = {}, errors = {};
-  for (const [name, rule] of Object.entries(FIELDS)) {
+  for (const name of FIELDS) {
+    const rule = fieldRule(c, name);
     const text = field(name).value.trim();
     const v = Number(text);
-    const lo = rule.min ?? c.sensor_min_um, hi = rule.max ?? c.sensor_max_um;
+    const lo = rule.min, hi = rule.max;
     if (text === "" || !Number.isFinite(v)) errors[name] = `${name}: a number of ${rule.unit}`;
     else if (v < lo || v > hi) errors[name] = `${name}: ${lo} to ${hi} ${rule.unit}`;
     else if (v !== c[name]) out[name] = v;
@@ -838,7 +849,7 @@ function checkSettings(c) {
 form.addEventListener("submit", async (ev) => {
   ev.preventDefault();
   const a = settingsAxis();
-  for (const name of [...Object.keys(FIELDS), "controller"]) fieldError(name, "");
+  for (const name of [...FIELDS, "controller"]) fieldError(name, "");
   const { out, errors } = checkSettings(a.info.config);
   $("settings-status").textContent = "";
   if (Object.keys(errors).length) {

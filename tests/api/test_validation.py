@@ -9,6 +9,9 @@ from typing import Any
 import httpx
 import pytest
 
+from backend.records import Mode
+from backend.runtime.commands import SETTING_LIMITS
+from backend.runtime.console_config import AxisSpec, ConfigError
 from tests.api.conftest import (
     TOLERANCE_NM,
     Server,
@@ -144,6 +147,45 @@ def test_config_changes_the_soft_limits_and_they_are_enforced(api: httpx.Client)
     response = api.patch("/config", json={"soft_min_um": -5.0, "soft_max_um": 485.0})
     assert response.status_code == 200
     assert wait_for_move(api, move(api, target_um=250.0))["status"] == "settled"
+
+
+def test_a_setting_has_one_range_the_config_file_the_api_and_the_page_agree_on(
+    api: httpx.Client,
+) -> None:
+    """A console.toml with move_timeout_s = 300 loaded while the API and the page allowed at
+    most 120 s: the page then refused every Apply. Each range now comes from one table, and
+    GET /config gives it to the page."""
+    before = api.get("/config").json()
+    limits = before["limits"]
+    assert limits == {
+        key: {"min": limit.low, "max": limit.high, "unit": limit.unit}
+        for key, limit in SETTING_LIMITS.items()
+    }
+    try:
+        for key, limit in limits.items():
+            for end in (limit["min"], limit["max"]):
+                AxisSpec.build("x", settings={key: end}, where="axes.x.")  # the file loads it
+                response = api.patch("/config", json={key: end})  # and the API takes it
+                assert response.status_code == 200, (key, end, response.text)
+            for beyond in (limit["min"] * 0.99, limit["max"] * 1.01):
+                with pytest.raises(ConfigError, match=f"axes.x.{key} must be"):
+                    AxisSpec.build("x", settings={key: beyond}, where="axes.x.")
+                response = api.patch("/config", json={key: beyond})
+                assert response.status_code == 422 and key in response.text, response.text
+    finally:
+        restored = api.patch("/config", json={key: before[key] for key in limits})
+        assert restored.status_code == 200, restored.text
+
+
+def test_the_modes_and_what_each_means_come_from_the_console(api: httpx.Client) -> None:
+    """The page's mode sets (which modes show a following error, which are latched) are read
+    from GET /modes, in telemetry's code order, rather than spelt again in the page."""
+    modes = api.get("/modes").json()
+    assert [(m["mode"], m["code"]) for m in modes] == [(m.value, m.code) for m in Mode]
+    assert {m["mode"] for m in modes if m["latched"]} == {"fault", "estop"}
+    assert {m["mode"] for m in modes if m["tracking"]} == {"rough", "precision", "holding"}
+    moving = {m["mode"] for m in modes if m["moving"]}
+    assert moving == {"rough", "precision", "jogging", "stopping", "commissioning"}
 
 
 @pytest.mark.parametrize(

@@ -367,6 +367,11 @@ def test_settings_round_trip_and_refusals_beside_the_field(
     expect(c.testid("settings-status")).to_contain_text("applied")
     config = httpx.get(f"{server.base_url}/api/v1/config").json()
     assert config["tolerance_nm"] == 25 and config["move_timeout_s"] == 8
+    # The page's ranges are the console's (a console.toml's 300 s was refused here at 120).
+    c.testid("setting-move_timeout_s").fill("300")
+    c.testid("settings-apply").click()
+    expect(c.testid("settings-status")).to_contain_text("applied to x: move_timeout_s")
+    assert httpx.get(f"{server.base_url}/api/v1/config").json()["move_timeout_s"] == 300
 
     # Checked on the page: out of the field's range, nothing is sent.
     tolerance.fill("0.2")

@@ -4,7 +4,8 @@ from fastapi import APIRouter, Request
 
 from backend.api.deps import ReadDep, ServiceDep, may_read
 from backend.api.errors import responses
-from backend.api.schemas import Health, Scene
+from backend.api.schemas import Health, ModeView, Scene
+from backend.records import Mode
 
 router = APIRouter(tags=["health"])
 
@@ -21,6 +22,23 @@ def health(request: Request, service: ServiceDep) -> dict[str, str | float]:
         out["data_dir"] = str(service.data_dir)
         out["telemetry_mb"] = service.telemetry_mb()
     return out
+
+
+@router.get("/modes", response_model=list[ModeView], responses=responses())
+def modes() -> list[dict[str, str | int | bool]]:
+    """Every mode an axis can be in, in telemetry's code order, with what it means: moving
+    (the table driven), latched (drives at zero until a reset), tracking (a target of its own,
+    so target less position is an error to show). Clients read their mode sets from here."""
+    return [
+        {
+            "mode": m.value,
+            "code": m.code,
+            "moving": m.moving,
+            "latched": m.latched,
+            "tracking": m.tracking,
+        }
+        for m in Mode
+    ]
 
 
 @router.get("/scene", dependencies=[ReadDep], response_model=Scene, responses=responses())
