@@ -160,6 +160,7 @@ def _commission_live(args: argparse.Namespace) -> int:
             for step in job["steps"][shown:]:
                 values = ", ".join(
                     f"{k} {m['value']:.4g} +/- {m['uncertainty']:.2g} {m['unit']}"
+                    + (" (nominal)" if m.get("source", "measured") != "measured" else "")
                     for k, m in step["values"].items()
                 )
                 print(f"  {step['step']}: {values}", file=sys.stderr, flush=True)
@@ -203,7 +204,9 @@ def _commission(args: argparse.Namespace) -> int:
 
     def say(step: str, values: dict[str, Any]) -> None:
         shown = ", ".join(
-            f"{k} {m.value:.4g} +/- {m.uncertainty:.2g} {m.unit}" for k, m in values.items()
+            f"{k} {m.value:.4g} +/- {m.uncertainty:.2g} {m.unit}"
+            + (" (nominal)" if m.source != "measured" else "")
+            for k, m in values.items()
         )
         print(f"  {step}: {shown}", file=sys.stderr, flush=True)
 
@@ -225,6 +228,7 @@ def _commission(args: argparse.Namespace) -> int:
     ]
     lines += [
         f"  {k:<40} {m.value:12.5g} +/- {m.uncertainty:<10.2g} {m.unit}"
+        + (f"  (nominal: {m.reason})" if m.source != "measured" else "")
         for k, m in profile.measured.items()
     ]
     result = {
@@ -232,10 +236,7 @@ def _commission(args: argparse.Namespace) -> int:
         "stage_time_s": profile.stage_time_s,
         "model": profile.model,
         "validation": v,
-        "measured": {
-            k: {"value": m.value, "uncertainty": m.uncertainty, "unit": m.unit}
-            for k, m in profile.measured.items()
-        },
+        "measured": {k: m.as_dict() for k, m in profile.measured.items()},
     }
     _print_json_or_table(result, args.json, "\n".join(lines))
     return 0
@@ -250,8 +251,12 @@ def _bench_commission(args: argparse.Namespace) -> int:
     def say(what: str) -> None:
         print(f"  ... {what}", file=sys.stderr, flush=True)
 
+    if args.family is not None and not 1 <= args.family <= 1000:
+        raise _UsageError(f"--family must be 1..1000 stages, got {args.family}")
     try:
-        result = run_bench(args.count, args.seed, progress=say, only=args.plant or None)
+        result = run_bench(
+            args.count, args.seed, progress=say, only=args.plant or None, family=args.family
+        )
     except ValueError as exc:
         raise _UsageError(f"--plant: {exc}") from None
     _print_json_or_table(result, args.json, format_table(result))
@@ -816,6 +821,15 @@ def build_parser() -> argparse.ArgumentParser:
         action="append",
         metavar="NAME",
         help="only this plant of the bench (repeatable; default: all nine)",
+    )
+    b_com.add_argument(
+        "--family",
+        type=int,
+        metavar="N",
+        help="N stages drawn at random (seeded by --seed) from labs' ranges instead of the "
+        "nine plants: table 0.5-2 kg, 2.5-5 N/A, coil 2.5-6 ohm and 50-150 mH, friction 1-6 N "
+        "(static 1.1-1.3 times), PZT stroke x0.3-2 and stiffness x0.2-2, breakaway 0.75-0.95, "
+        "noise 0-2 nm; a stage whose coil cannot give 1.5 times its static friction is skipped",
     )
     b_com.set_defaults(run=_bench_commission)
 

@@ -290,6 +290,11 @@ class MeasuredValue(BaseModel):
     value: float
     uncertainty: float = Field(description="one standard error (or the spread), in `unit`")
     unit: str
+    source: Literal["measured", "nominal"] = Field(
+        description="nominal: not measured within the experiments' budget; the nominal value"
+        " stays in force (`reason` says why)"
+    )
+    reason: str | None = None
 
 
 class CommissionStep(BaseModel):

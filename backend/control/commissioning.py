@@ -54,6 +54,11 @@ WINDOW_TICKS = 9  # the windows of the force balance (as the controller's online
 SLIDING_M_S = 2.5e-3  # past the Stribeck region (its 1 mm/s), where friction is Coulomb
 PULSE_AMPLITUDES_V = (10.0, 20.0, 40.0, 80.0, 120.0)
 PULSE_REPEATS = 3
+# A pulse series whose fit is too uncertain is followed by more, each at these fractions of the
+# stack's full amplitude (a short or soft stack steps by a few counts below 80 V), the steps of
+# every series fitted together; after PULSE_SERIES the step law keeps its nominal value.
+PULSE_MORE_FRACTIONS = (0.3, 0.45, 0.6, 0.75, 0.9, 1.0)
+PULSE_SERIES = 3
 PULSE_WIDTH_S = 2e-3
 # A repeat of a pulse whose readings show the board played a plan beyond the experiment's held
 # drive (a host late more than HOLD_TICKS) is measured again, at most this many times.
@@ -81,6 +86,22 @@ class Measured:
     value: float
     uncertainty: float  # one standard error (or the spread, where it says so)
     unit: str
+    # "measured"; or "nominal": the experiment could not show it within its budget, and the
+    # controller keeps the nominal model's value (reason says why).
+    source: str = "measured"
+    reason: str = ""
+
+    def as_dict(self) -> dict[str, float | str]:
+        """As the profile, the API and the CLI's JSON spell it."""
+        out: dict[str, float | str] = {
+            "value": self.value,
+            "uncertainty": self.uncertainty,
+            "unit": self.unit,
+            "source": self.source,
+        }
+        if self.reason:
+            out["reason"] = self.reason
+        return out
 
 
 @dataclass(slots=True)
@@ -189,7 +210,7 @@ def coil_steps(volts: float, ticks: int = 120) -> Experiment:
 
 def pulses(
     hold_v: float, direction: float, amplitudes: tuple[float, ...] = PULSE_AMPLITUDES_V
-) -> Experiment:
+) -> Experiment:  # (hold_v, direction, *amplitudes) as experiment() takes them
     """Under a hold thrust toward `direction`, PZT pulses of rising amplitude, PULSE_REPEATS of
     each: the reading averaged over 10 ms before and after each (20 ms after it fired)."""
     v = direction * abs(hold_v)
@@ -247,7 +268,7 @@ def experiment(kind: str, model: NominalModel, dt_s: float, args: tuple[float, .
     if kind == "coil":
         return coil_steps(args[0])
     if kind == "pulses":
-        return pulses(args[0], args[1])
+        return pulses(args[0], args[1], tuple(args[2:]) or PULSE_AMPLITUDES_V)
     raise ValueError(f"unknown experiment {kind!r}; one of {', '.join(EXPERIMENTS)}")
 
 
@@ -508,15 +529,23 @@ MAX_RELATIVE_UNCERTAINTY = {
 }
 
 
-def check_fits(values: dict[str, Measured]) -> None:
-    """CommissioningError naming the first fit too uncertain to use."""
+def fit_problem(values: dict[str, Measured]) -> str | None:
+    """The first measured fit too uncertain to use, in words; None if every one will do."""
     for key, limit in MAX_RELATIVE_UNCERTAINTY.items():
         m = values.get(key)
-        if m is None:
+        if m is None or m.source != "measured":
             continue
         relative = m.uncertainty / abs(m.value) if m.value else math.inf
         if not relative <= limit:
-            raise CommissioningError(
+            return (
                 f"{key}: {m.value:.4g} +/- {m.uncertainty:.2g} {m.unit} is a poor fit "
                 f"({100 * relative:.0f} % uncertain, at most {100 * limit:.0f} % is used)"
             )
+    return None
+
+
+def check_fits(values: dict[str, Measured]) -> None:
+    """CommissioningError naming the first fit too uncertain to use."""
+    problem = fit_problem(values)
+    if problem is not None:
+        raise CommissioningError(problem)

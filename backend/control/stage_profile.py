@@ -12,10 +12,18 @@ The file is TOML, versioned:
     value = 1.46
     uncertainty = 0.004
     unit = "kg"
+    source = "measured"
+    [measured.pzt_step_gain_forward_m]
+    value = 2.2e-10
+    uncertainty = 0.0
+    unit = "m/V^1.5"
+    source = "nominal"           # not measured within the budget: the nominal value stays
+    reason = "not measured in 3 pulse series: ... is a poor fit (76 % uncertain, ...)"
     ...
 
-Values a profile does not carry (the Stribeck velocity, the VCM's damping, the sensor's range)
-stay the nominal model's.
+Values a profile does not carry (the Stribeck velocity, the VCM's damping, the sensor's range),
+and those marked nominal, stay the nominal model's. A file without `source` keys (written
+before them) reads as all measured.
 """
 
 from __future__ import annotations
@@ -46,7 +54,8 @@ PROFILE_KEYS = {
     "gains",
 }
 MODEL_CHOICES = ("commissioned", "nominal")
-MEASURED_KEYS = {"value", "uncertainty", "unit"}
+MEASURED_KEYS = {"value", "uncertainty", "unit", "source", "reason"}
+SOURCES = ("measured", "nominal")
 
 
 class ProfileError(ValueError):
@@ -78,10 +87,7 @@ class StageProfile:
             "model": self.model,
             "validation": self.validation,
             "gains": self.gains,
-            "measured": {
-                k: {"value": m.value, "uncertainty": m.uncertainty, "unit": m.unit}
-                for k, m in self.measured.items()
-            },
+            "measured": {k: m.as_dict() for k, m in self.measured.items()},
         }
         return tomli_w.dumps(doc)
 
@@ -122,8 +128,17 @@ def load_profile(path: str | Path) -> StageProfile:
             raise ProfileError(f"profile {p}: measured.{key}.value must be a number")
         if not math.isfinite(value) or (key in POSITIVE and value <= 0.0):
             raise ProfileError(f"profile {p}: measured.{key}.value must be > 0, got {value}")
+        source = entry.get("source", "measured")
+        if source not in SOURCES:
+            raise ProfileError(
+                f"profile {p}: measured.{key}.source must be one of {', '.join(SOURCES)}"
+            )
         measured[key] = Measured(
-            float(value), float(entry.get("uncertainty", 0.0)), str(entry.get("unit", ""))
+            float(value),
+            float(entry.get("uncertainty", 0.0)),
+            str(entry.get("unit", "")),
+            source=source,
+            reason=str(entry.get("reason", "")),
         )
     gains = doc.get("gains", {})
     if not isinstance(gains, dict):
@@ -187,7 +202,7 @@ def model_from_profile(profile: StageProfile, base: NominalModel | None = None) 
     sums: dict[str, list[float]] = {}
     for key, m in profile.measured.items():
         name = MODEL_FIELDS.get(key)
-        if name is not None:
+        if name is not None and m.source == "measured":  # else the base's value stays
             sums.setdefault(name, []).append(m.value)
     changes = {name: sum(v) / len(v) for name, v in sums.items()}
     if changes.get("static_friction_n", math.inf) <= changes.get("coulomb_friction_n", 0.0):

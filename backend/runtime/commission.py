@@ -290,9 +290,50 @@ class Commissioning:
         for direction, name in ((1.0, "forward"), (-1.0, "backward")):
             friction = out[f"kinetic_friction_{name}_n"].value
             volts = hold * friction * r_ohm / kv
-            result = self.bench.run("pulses", "pulses", (volts, direction))
-            report(f"pulses {name}", cm.fit_pulses(result, resolution))
+            report(*self._pulse_law(volts, direction, name, resolution, middle))
         return out
+
+    def _pulse_law(
+        self, volts: float, direction: float, name: str, resolution_m: float, middle_m: float
+    ) -> tuple[str, dict[str, cm.Measured]]:
+        """The PZT's step law one way: a pulse series, and while its fit is too uncertain (a
+        short or soft stack steps by a few counts) more series at higher amplitudes, every
+        step fitted together. Past cm.PULSE_SERIES the law keeps its nominal value, marked so
+        (the IFC learns the step online from there)."""
+        full_v = self.model.pzt_voltage_max_v
+        amplitudes: tuple[float, ...] = cm.PULSE_AMPLITUDES_V
+        steps: dict[float, list[float]] = {}
+        problem = ""
+        for series in range(1, cm.PULSE_SERIES + 1):
+            step = f"pulses {name}" if series == 1 else f"pulses {name}, series {series}"
+            if series > 1:
+                self.centre(middle_m)
+                amplitudes = tuple(round(f * full_v, 1) for f in cm.PULSE_MORE_FRACTIONS)
+                self.bench.note(f"{step} (up to {amplitudes[-1]:g} V): {problem}")
+            result = self.bench.run(step, "pulses", (volts, direction, *amplitudes))
+            for amplitude, seen in result["steps"].items():
+                steps.setdefault(amplitude, []).extend(seen)
+            try:
+                fit = cm.fit_pulses({"steps": steps, "direction": direction}, resolution_m)
+            except cm.CommissioningError as exc:
+                problem = str(exc)
+                continue
+            found = cm.fit_problem(fit)
+            if found is None:
+                return step, fit
+            problem = found
+            if self.progress and series < cm.PULSE_SERIES:
+                self.progress(f"{step}: {problem}; one series more, up to {full_v:g} V", fit)
+        ifc = SWITCHING_TUNINGS["hybrid"].ifc
+        why = f"not measured in {cm.PULSE_SERIES} pulse series: {problem}"
+        return f"pulses {name}, kept nominal", {
+            f"pzt_step_gain_{name}_m": cm.Measured(
+                ifc.step_gain_m, 0.0, "m/V^1.5", source="nominal", reason=why
+            ),
+            f"pzt_threshold_{name}_v": cm.Measured(
+                ifc.threshold_v, 0.0, "V", source="nominal", reason=why
+            ),
+        }
 
     def commission(self, stage: str, controller: str, old: NominalModel) -> StageProfile:
         """The whole sequence: measure, tune the gains on a plant built from the measurements,

@@ -204,10 +204,7 @@ class CommissionJob:
     def _progress(self, step: str, values: dict[str, cm.Measured]) -> None:
         entry = {
             "step": step,
-            "values": {
-                k: {"value": m.value, "uncertainty": m.uncertainty, "unit": m.unit}
-                for k, m in values.items()
-            },
+            "values": {k: m.as_dict() for k, m in values.items()},
         }
         with self._lock:
             self.steps.append(entry)

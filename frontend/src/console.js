@@ -191,7 +191,7 @@ class Axis {
       list.replaceChildren(...d.steps.map((s) => {
         const li = document.createElement("li");
         li.dataset.step = s.step;
-        const values = Object.entries(s.values).map(([k, m]) => `${k.replace(UNIT_SUFFIX, "").replaceAll("_", " ")} ${f.measured(m.value, m.uncertainty, m.unit)}`);
+        const values = Object.entries(s.values).map(([k, m]) => `${k.replace(UNIT_SUFFIX, "").replaceAll("_", " ")} ${f.measured(m.value, m.uncertainty, m.unit)}${m.source === "nominal" ? ` (nominal: ${m.reason || "not measured"})` : ""}`);
         li.textContent = `${s.step}: ${values.join("; ")}`;
         return li;
       }));

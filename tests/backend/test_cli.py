@@ -69,6 +69,12 @@ def test_unknown_command_exits_2_with_one_line() -> None:
     assert len(done.stderr.strip().splitlines()) == 1
 
 
+def test_a_family_of_no_stages_exits_2_naming_the_flag_and_its_range() -> None:
+    done = run("bench", "commission", "--family", "0")
+    assert done.returncode == 2 and done.stdout == ""
+    assert "--family must be 1..1000 stages, got 0" in done.stderr
+
+
 def test_bench_sim_speed_only_prints_figures() -> None:
     done = run("bench", "sim", "--no-reference", "--json")
     assert done.returncode == 0, done.stderr

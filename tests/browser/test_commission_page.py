@@ -44,7 +44,7 @@ def test_commission_from_the_page_measures_the_stage_and_builds_its_controller_o
         expect(steps.locator(f'li[data-step="{step}"]')).to_contain_text("±")
     expect(steps.locator('li[data-step="tuning"]')).to_be_attached()
     # The last experiment before validation: the pulses, each step against its amplitude.
-    expect(caption).to_contain_text("pulses: step")
+    expect(caption).to_contain_text("pulses backward: step")
     assert console.testid("commission-plot").locator("circle").count() == 15
     status = console.text("commission-status")
     assert "s of stage time" in status and "profile" in status, status

@@ -4,6 +4,7 @@ jammed guide leaves the stage at rest with nothing changed."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -14,7 +15,13 @@ from backend.control.stage_profile import ProfileError, load_profile, model_from
 from backend.hardware.sim_stage import Plant, SimulatedStage
 from backend.runtime import commands as cmd
 from backend.runtime.commission import Commissioning, CommissioningStopped, LockstepBench
-from backend.scenario.commission import commission_plant
+from backend.scenario.commission import (
+    THRUST_MARGIN,
+    commission_plant,
+    drive_limit_thrust_n,
+    family_plants,
+    family_row,
+)
 from backend.scenario.runner import random_targets, run_moves
 
 REF = Plant.reference()
@@ -73,6 +80,30 @@ def test_a_profile_survives_its_file_and_bad_ones_are_refused_naming_the_key(
             load_profile(path)
 
 
+def test_a_value_kept_nominal_is_marked_so_in_the_file_and_the_model_keeps_its_own(
+    reference_profile,
+    tmp_path: Path,  # type: ignore[no-untyped-def]
+) -> None:
+    why = "not measured in 3 pulse series: a poor fit"
+    measured = dict(reference_profile.measured)
+    measured["pzt_step_gain_forward_m"] = cm.Measured(
+        3e-10, 0.0, "m/V^1.5", source="nominal", reason=why
+    )
+    profile = dataclasses.replace(reference_profile, measured=measured, model="commissioned")
+    path = tmp_path / "stage.toml"
+    profile.save(path)
+    text = path.read_text()
+    assert 'source = "nominal"' in text and why in text and 'source = "measured"' in text
+    again = load_profile(path)
+    assert again.measured["pzt_step_gain_forward_m"] == measured["pzt_step_gain_forward_m"]
+    backward = reference_profile.measured["pzt_step_gain_backward_m"].value
+    # Only the value measured goes into the model (the two directions' mean otherwise).
+    assert model_from_profile(again).pzt_step_gain_m == backward
+    path.write_text(text.replace('source = "nominal"', 'source = "guessed"'))
+    with pytest.raises(ProfileError, match=r"pzt_step_gain_forward_m\.source"):
+        load_profile(path)
+
+
 def test_the_commissioned_model_drives_a_stage_with_twice_the_friction() -> None:
     profile = commission_plant(DOUBLE_FRICTION, seed=2)
     assert profile.model == "commissioned", profile.validation
@@ -115,3 +146,74 @@ def test_a_jammed_guide_stops_commissioning_naming_the_experiment() -> None:
     with pytest.raises(cm.CommissioningError, match="breakaway forward: the table did not move"):
         bench.run("breakaway", "breakaway", (1.0, 0.0))
     assert stage.vcm_voltage_v == 0.0
+
+
+def test_a_family_of_stages_is_drawn_from_the_declared_ranges_and_skips_only_undrivable_ones() -> (
+    None
+):
+    """`bench commission --family N --seed S`: N stages unlike the reference, the same for the
+    same seed; every one within the declared ranges, and a draw skipped only when its coil cannot
+    push 1.5 times its static friction at the drive limit."""
+    family, skipped = family_plants(40, seed=1)
+    again, _ = family_plants(40, seed=1)
+    other, _ = family_plants(40, seed=2)
+    assert len(family) == 40 and family == again and family != other
+    assert skipped > 0  # the ranges do hold stages no coil of theirs can move
+    for plant in family.values():
+        row = family_row(plant)
+        assert row["thrust_at_limit_n"] >= THRUST_MARGIN * plant.static_friction_n
+        assert 0.5 <= plant.table_mass_kg <= 2.0
+        assert 2.5 <= plant.force_constant_n_per_a <= 5.0
+        assert plant.back_emf_constant_vs_per_m == plant.force_constant_n_per_a
+        assert 2.5 <= plant.coil_resistance_ohm <= 6.0 and 50 <= row["coil_inductance_mh"] <= 150
+        assert 1.0 <= plant.coulomb_friction_n <= 6.0
+        assert 1.1 <= plant.static_friction_n / plant.coulomb_friction_n <= 1.3
+        assert 0.3 <= row["pzt_stroke_x"] <= 2.0 and 0.2 <= row["pzt_stiffness_x"] <= 2.0
+        assert 0.75 <= plant.breakaway_ratio <= 0.95 and 0 <= row["sensor_noise_nm"] <= 2.0
+    weak = REF.replace(
+        force_constant_n_per_a=2.5,
+        back_emf_constant_vs_per_m=2.5,
+        coil_resistance_ohm=6.0,
+        coulomb_friction_n=3.5,
+        static_friction_n=4.5,
+    )
+    assert drive_limit_thrust_n(weak) < THRUST_MARGIN * weak.static_friction_n  # 4.2 N < 6.75 N
+
+
+# A shorter, softer PZT stack than the reference: its pulses step a few sensor counts, and the
+# first series' fit of the step law was too uncertain (commissioning refused the stage, "a poor
+# fit", though the nominal controller settles every move on it).
+SHORT_SOFT_STACK = REF.replace(
+    pzt_stroke_m_per_v=REF.pzt_stroke_m_per_v * 0.3,
+    pzt_stiffness_n_per_m=REF.pzt_stiffness_n_per_m * 0.25,
+)
+
+
+def test_a_short_soft_stack_is_commissioned_with_more_pulse_series_each_shown() -> None:
+    steps: list[str] = []
+    profile = commission_plant(SHORT_SOFT_STACK, 0, progress=lambda step, _: steps.append(step))
+    # Each repetition shown, and why: the first series' fit, too uncertain, then the second.
+    assert any("pulses forward: " in s and "poor fit" in s and "150 V" in s for s in steps), steps
+    assert "pulses forward, series 2" in steps, steps
+    for name in ("forward", "backward"):
+        gain = profile.measured[f"pzt_step_gain_{name}_m"]
+        if gain.source == "measured":
+            assert gain.uncertainty <= cm.MAX_RELATIVE_UNCERTAINTY[gain_key(name)] * gain.value
+        else:
+            assert gain.source == "nominal" and "pulse series" in gain.reason, gain
+    # The file keeps each value's source, and the controller built on it drives the stage.
+    model = model_from_profile(profile)
+    ran = run_moves(
+        "hybrid",
+        random_targets(8, 3),
+        1.0,
+        params=SHORT_SOFT_STACK,
+        seed=3,
+        start_m=250e-6,
+        model=model,
+    )
+    assert all(m.settled for m in ran.moves), [m.settle_s for m in ran.moves]
+
+
+def gain_key(name: str) -> str:
+    return f"pzt_step_gain_{name}_m"
