@@ -24,7 +24,7 @@ def health(request: Request, service: ServiceDep) -> dict[str, str | float]:
     return out
 
 
-@router.get("/modes", response_model=list[ModeView], responses=responses())
+@router.get("/modes", dependencies=[ReadDep], response_model=list[ModeView], responses=responses())
 def modes() -> list[dict[str, str | int | bool]]:
     """Every mode an axis can be in, in telemetry's code order, with what it means: moving
     (the table driven), latched (drives at zero until a reset), tracking (a target of its own,
