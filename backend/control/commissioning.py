@@ -69,12 +69,28 @@ HOLD_TICKS = 3
 MAX_DRIVE_DELAY_TICKS = 4  # a board's drive may lag the reading it answers by this many ticks
 MARGIN_M = 20e-6  # an experiment stops this far inside a soft limit
 BACK_M = 10e-6  # a table released springs back its presliding (a few um): not a runaway
-EXPERIMENTS = ("rest", "breakaway", "coil", "pulses")
+# While the breakaway shots' slides give too few windows to fit the mass and the kinetic
+# friction (a heavy table on a weak coil, or static friction barely above kinetic, accelerates
+# slowly at its breakaway thrust), slides of their own follow, a pair at a time: a step of
+# SLIDE_OVER_STATIC times the static friction measured (at most SLIDE_DRIVE_FRACTION of the
+# drive limit) until the table has gone SLIDE_DISTANCE_M, then released to brake.
+SLIDE_OVER_STATIC = 1.4
+SLIDE_DRIVE_FRACTION = 0.95
+SLIDE_DISTANCE_M = 100e-6
+SLIDE_SPEED_M_S = 6e-3
+SLIDE_MAX_TICKS = 500
+SLIDE_PAIRS = 4
+# A slide's thrust must be above the breakaway thrust measured by this factor, or the slide
+# would not start: a coil that cannot give that within SLIDE_DRIVE_FRACTION of the drive limit
+# is refused with both figures. (The thrust at which a ramp sets the table moving is above the
+# static friction by the bristles' damping at that speed: 1.4 times it on a heavy table.)
+SLIDE_MIN_OVER_STATIC = 1.02
+EXPERIMENTS = ("rest", "breakaway", "coil", "pulses", "slide")
 # The room an experiment needs toward the soft limit it goes to: a breakaway's slide is 60-90
 # um (and a table sliding at the margin cannot be braked in 20 um: the coil's current lags by
 # L/R, 26 ms; one started 45 um from the limit ran to the sensor's end); 15 pulses of up to
 # 2 um.
-ROOM_M = {"breakaway": 150e-6, "pulses": 50e-6}
+ROOM_M = {"breakaway": 150e-6, "pulses": 50e-6, "slide": 150e-6}
 
 
 class CommissioningError(RuntimeError):
@@ -174,9 +190,13 @@ def breakaway(
             broke_at = k
         at_limit = at_limit + 1 if abs(v) >= limit else 0
         if at_limit > 1000:
+            amps = abs(reading.coil_current_a)
             raise CommissioningError(
                 f"breakaway {'forward' if direction > 0 else 'backward'}: the table did not "
-                f"move at the amplifier's limit ({limit:g} V) for 1 s: jammed?"
+                f"move at the amplifier's limit ({limit:g} V, {amps:.3g} A in the coil: about "
+                f"{amps * model.force_constant_n_per_a:.2f} N at the model's "
+                f"{model.force_constant_n_per_a:g} N/A) for 1 s: its static friction is more "
+                "than the coil can give, or the guide is jammed"
             )
         if direction * (reading.position_m - x0) > 50e-6:  # crept that far: not presliding
             raise CommissioningError(
@@ -196,6 +216,46 @@ def breakaway(
         xs = trace.position_m
         still = still + 1 if abs(xs[-1] - xs[-2]) < 20e-9 else 0
     return {"trace": trace, "broke_at": broke_at, "direction": direction, "start_n": start_n}
+
+
+def slide(
+    model: NominalModel,
+    direction: float,
+    dt_s: float,
+    volts: float,
+    offset_a: float,
+    current_a: float,
+) -> Experiment:
+    """A step of `volts` toward `direction` until the table slides faster than SLIDE_SPEED_M_S
+    or has gone SLIDE_DISTANCE_M (at most SLIDE_MAX_TICKS); then the drive limit the other way
+    until the coil's current (less the monitor's offset) has fallen under a tenth of
+    `current_a`, the current the step drives: released with its L/R alone, a coil of 60 ms
+    would push the table on for hundreds of micrometres. Then wait until it stands still."""
+    limit = model.vcm_voltage_limit_v
+    v = direction * min(abs(volts), limit)
+    trace = Trace()
+    reading = yield (0.0, 0.0)
+    trace.add(reading, 0.0)
+    x0 = reading.position_m
+    for k in range(SLIDE_MAX_TICKS):
+        reading = yield (v, 0.0)
+        trace.add(reading, v)
+        xs = trace.position_m
+        fast = k > 5 and direction * (xs[-1] - xs[-6]) > 5 * SLIDE_SPEED_M_S * dt_s
+        if fast or direction * (reading.position_m - x0) > SLIDE_DISTANCE_M:
+            break
+    for _ in range(200):
+        if direction * (reading.coil_current_a - offset_a) < 0.1 * abs(current_a):
+            break
+        reading = yield (-direction * limit, 0.0)
+        trace.add(reading, -direction * limit)
+    still = 0
+    while still < 30:
+        reading = yield (0.0, 0.0)
+        trace.add(reading, 0.0)
+        xs = trace.position_m
+        still = still + 1 if abs(xs[-1] - xs[-2]) < 20e-9 else 0
+    return {"trace": trace, "direction": direction}
 
 
 def coil_steps(volts: float, ticks: int = 120) -> Experiment:
@@ -260,7 +320,8 @@ def _pulse_step(v: float, amplitude: float) -> Generator[Drive, Any, tuple[float
 
 def experiment(kind: str, model: NominalModel, dt_s: float, args: tuple[float, ...]) -> Experiment:
     """One experiment by name, as the sequence asks a stage (in lockstep or a live loop) for it:
-    rest (), breakaway (direction, start_n), coil (volts), pulses (hold_v, direction)."""
+    rest (), breakaway (direction, start_n), coil (volts), pulses (hold_v, direction),
+    slide (direction, volts, offset_a, current_a)."""
     if kind == "rest":
         return rest()
     if kind == "breakaway":
@@ -269,6 +330,8 @@ def experiment(kind: str, model: NominalModel, dt_s: float, args: tuple[float, .
         return coil_steps(args[0])
     if kind == "pulses":
         return pulses(args[0], args[1], tuple(args[2:]) or PULSE_AMPLITUDES_V)
+    if kind == "slide":
+        return slide(model, args[0], dt_s, args[1], args[2], args[3])
     raise ValueError(f"unknown experiment {kind!r}; one of {', '.join(EXPERIMENTS)}")
 
 
@@ -279,7 +342,7 @@ def lacks_room(
     room = ROOM_M.get(kind)
     if room is None or not args:
         return None
-    direction = args[0] if kind == "breakaway" else args[1] if len(args) > 1 else 1.0
+    direction = args[0] if kind in ("breakaway", "slide") else args[1] if len(args) > 1 else 1.0
     left = soft_max_m - position_m if direction > 0 else position_m - soft_min_m
     if left < room:
         way = "forward" if direction > 0 else "backward"

@@ -275,10 +275,9 @@ class Commissioning:
             report("vcm", self.vcm)
         damping_m = self.vcm.get("vcm_damping_ns_per_m")
         damping = damping_m.value if damping_m is not None else m.damping_ns_per_m
-        report(
-            "sliding",
-            cm.fit_sliding([s["trace"] for s in [*slides, *shots]], offset, kv, damping, dt),
-        )
+        static_n = max(kv * _broke_current(s, offset) for s in shots)
+        traces = [s["trace"] for s in [*slides, *shots]]
+        report(*self._sliding(traces, offset, kv, damping, r_ohm, static_n, middle))
         static: dict[str, list[cm.Measured]] = {}
         for s in shots:
             for key, value in cm.fit_breakaway(s, offset, kv).items():
@@ -292,6 +291,64 @@ class Commissioning:
             volts = hold * friction * r_ohm / kv
             report(*self._pulse_law(volts, direction, name, resolution, middle))
         return out
+
+    def _sliding(
+        self,
+        traces: list[cm.Trace],
+        offset_a: float,
+        kv: float,
+        damping: float,
+        r_ohm: float,
+        static_n: float,
+        middle_m: float,
+    ) -> tuple[str, dict[str, cm.Measured]]:
+        """The mass and the kinetic friction from every slide so far, and while their fit fails
+        or is too uncertain, a pair of slides more (forward, backward) at a thrust above the
+        static friction measured, up to cm.SLIDE_PAIRS pairs. A coil that cannot push the table
+        past its static friction by a margin at the drive limit is a stage refused, with both
+        figures."""
+        dt = self.bench.tick_s
+        limit_v = self.model.vcm_voltage_limit_v
+        limit_n = kv * limit_v / r_ohm
+        problem = ""
+        for pair in range(cm.SLIDE_PAIRS + 1):
+            step = "sliding" if pair == 0 else f"sliding, slides {pair}"
+            try:
+                fit = cm.fit_sliding(traces, offset_a, kv, damping, dt)
+                problem = cm.fit_problem(fit) or ""
+            except cm.CommissioningError as exc:
+                problem = str(exc)
+            if not problem:
+                return step, fit
+            if pair == cm.SLIDE_PAIRS:
+                break
+            thrust_n = min(cm.SLIDE_OVER_STATIC * static_n, cm.SLIDE_DRIVE_FRACTION * limit_n)
+            if thrust_n < cm.SLIDE_MIN_OVER_STATIC * static_n:
+                raise cm.CommissioningError(
+                    f"{problem}; and the coil cannot slide the table faster: at the drive limit "
+                    f"({limit_v:g} V over {r_ohm:.3g} ohm at {kv:.3g} N/A) it gives "
+                    f"{limit_n:.2f} N against {static_n:.2f} N measured at breakaway: a stage "
+                    "this controller cannot drive"
+                )
+            if self.progress:
+                why = problem.removeprefix("sliding: ")
+                self.progress(
+                    f"sliding: {why}; slides {pair + 1} forward and backward at {thrust_n:.2f} N",
+                    {},
+                )
+            amps = thrust_n / kv
+            span = self.config.soft_max_m - self.config.soft_min_m
+            for direction, way in ((1.0, "forward"), (-1.0, "backward")):
+                # from a quarter of the range in, toward the far side: room to brake
+                moved = self.centre(middle_m - direction * 0.25 * span)
+                traces += [m["trace"] for m in moved]
+                args = (direction, amps * r_ohm, offset_a, amps)
+                shot = self.bench.run(f"sliding, slide {pair + 1} {way}", "slide", args)
+                traces.append(shot["trace"])
+        raise cm.CommissioningError(
+            f"{problem} (after {cm.SLIDE_PAIRS} pairs of slides at up to "
+            f"{min(cm.SLIDE_OVER_STATIC * static_n, cm.SLIDE_DRIVE_FRACTION * limit_n):.2f} N)"
+        )
 
     def _pulse_law(
         self, volts: float, direction: float, name: str, resolution_m: float, middle_m: float

@@ -113,6 +113,12 @@ def drive_limit_thrust_n(plant: Plant) -> float:
     return plant.force_constant_n_per_a * amps
 
 
+def static_friction_n(plant: Plant) -> float:
+    """The stage's static friction: the plant's, at the reference normal load, scaled by the
+    table's weight (and preload)."""
+    return plant.static_friction_n * plant.friction_scale
+
+
 def family_plants(n: int, seed: int) -> tuple[dict[str, Plant], int]:
     """n stages drawn at random from FAMILY_RANGES (seeded), and how many draws were skipped
     because their coil could not give THRUST_MARGIN times their static friction."""
@@ -122,7 +128,10 @@ def family_plants(n: int, seed: int) -> tuple[dict[str, Plant], int]:
     skipped = 0
     while len(plants) < n:
         d = {key: float(rng.uniform(lo, hi)) for key, (lo, hi) in FAMILY_RANGES.items()}
-        coulomb = d["coulomb_friction_n"]
+        # The friction drawn is the stage's own; the plant's friction parameters are at the
+        # reference normal load, and scale with the table's weight.
+        heavy = ref.replace(table_mass_kg=d["table_mass_kg"])
+        coulomb = d["coulomb_friction_n"] / heavy.friction_scale
         plant = ref.replace(
             table_mass_kg=d["table_mass_kg"],
             bristle_damping_ns_per_m=float(
@@ -139,7 +148,7 @@ def family_plants(n: int, seed: int) -> tuple[dict[str, Plant], int]:
             breakaway_ratio=d["breakaway_ratio"],
             sensor_noise_m=d["sensor_noise_m"],
         )
-        if drive_limit_thrust_n(plant) < THRUST_MARGIN * plant.static_friction_n:
+        if drive_limit_thrust_n(plant) < THRUST_MARGIN * static_friction_n(plant):
             skipped += 1
             continue
         plants[f"stage {len(plants) + 1}"] = plant
@@ -154,8 +163,8 @@ def family_row(plant: Plant) -> dict[str, float]:
         "force_constant_n_per_a": round(plant.force_constant_n_per_a, 3),
         "coil_resistance_ohm": round(plant.coil_resistance_ohm, 3),
         "coil_inductance_mh": round(plant.coil_inductance_h * 1e3, 1),
-        "coulomb_friction_n": round(plant.coulomb_friction_n, 2),
-        "static_friction_n": round(plant.static_friction_n, 2),
+        "coulomb_friction_n": round(plant.coulomb_friction_n * plant.friction_scale, 2),
+        "static_friction_n": round(static_friction_n(plant), 2),
         "pzt_stroke_x": round(plant.pzt_stroke_m_per_v / ref.pzt_stroke_m_per_v, 2),
         "pzt_stiffness_x": round(plant.pzt_stiffness_n_per_m / ref.pzt_stiffness_n_per_m, 2),
         "breakaway_ratio": round(plant.breakaway_ratio, 3),

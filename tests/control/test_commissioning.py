@@ -21,6 +21,7 @@ from backend.scenario.commission import (
     drive_limit_thrust_n,
     family_plants,
     family_row,
+    static_friction_n,
 )
 from backend.scenario.runner import random_targets, run_moves
 
@@ -161,12 +162,13 @@ def test_a_family_of_stages_is_drawn_from_the_declared_ranges_and_skips_only_und
     assert skipped > 0  # the ranges do hold stages no coil of theirs can move
     for plant in family.values():
         row = family_row(plant)
-        assert row["thrust_at_limit_n"] >= THRUST_MARGIN * plant.static_friction_n
+        # the stage's own friction, as its table's weight makes it
+        assert row["thrust_at_limit_n"] >= THRUST_MARGIN * static_friction_n(plant)
         assert 0.5 <= plant.table_mass_kg <= 2.0
         assert 2.5 <= plant.force_constant_n_per_a <= 5.0
         assert plant.back_emf_constant_vs_per_m == plant.force_constant_n_per_a
         assert 2.5 <= plant.coil_resistance_ohm <= 6.0 and 50 <= row["coil_inductance_mh"] <= 150
-        assert 1.0 <= plant.coulomb_friction_n <= 6.0
+        assert 1.0 <= row["coulomb_friction_n"] <= 6.0
         assert 1.1 <= plant.static_friction_n / plant.coulomb_friction_n <= 1.3
         assert 0.3 <= row["pzt_stroke_x"] <= 2.0 and 0.2 <= row["pzt_stiffness_x"] <= 2.0
         assert 0.75 <= plant.breakaway_ratio <= 0.95 and 0 <= row["sensor_noise_nm"] <= 2.0
@@ -177,7 +179,7 @@ def test_a_family_of_stages_is_drawn_from_the_declared_ranges_and_skips_only_und
         coulomb_friction_n=3.5,
         static_friction_n=4.5,
     )
-    assert drive_limit_thrust_n(weak) < THRUST_MARGIN * weak.static_friction_n  # 4.2 N < 6.75 N
+    assert drive_limit_thrust_n(weak) < THRUST_MARGIN * static_friction_n(weak)  # 4.2 < 6.75 N
 
 
 # A shorter, softer PZT stack than the reference: its pulses step a few sensor counts, and the
@@ -217,3 +219,54 @@ def test_a_short_soft_stack_is_commissioned_with_more_pulse_series_each_shown() 
 
 def gain_key(name: str) -> str:
     return f"pzt_step_gain_{name}_m"
+
+
+# A heavier table than "table mass x1.7" on a weaker motor than "weak motor (3.0 N/A, 5.5
+# ohm)": at its breakaway thrust it accelerates so slowly that the breakaway shots' slides gave
+# too few windows of sliding ("4 windows of sliding, too few each way": commissioning refused
+# it, and the nominal controller settles 1 of 12 moves on it).
+HEAVY_ON_WEAK = REF.replace(
+    table_mass_kg=REF.table_mass_kg * 1.9,
+    force_constant_n_per_a=2.8,
+    back_emf_constant_vs_per_m=2.8,
+    coil_resistance_ohm=6.0,
+)
+
+
+def test_a_heavy_table_on_a_weak_motor_is_commissioned_with_slides_of_its_own() -> None:
+    steps: list[str] = []
+    profile = commission_plant(HEAVY_ON_WEAK, 0, progress=lambda step, _: steps.append(step))
+    assert any(s.startswith("sliding: ") and "slides 1 forward and backward at" in s for s in steps)
+    mass = profile.measured["total_mass_kg"]
+    true_mass = HEAVY_ON_WEAK.table_mass_kg + HEAVY_ON_WEAK.shaft_mass_kg
+    assert mass.source == "measured" and mass.value == pytest.approx(true_mass, rel=0.05), mass
+    kinetic = profile.measured["kinetic_friction_forward_n"].value
+    # friction grows with the table's weight: 3.5 N here for the reference's 2.5 N
+    coulomb = HEAVY_ON_WEAK.coulomb_friction_n * HEAVY_ON_WEAK.friction_scale
+    assert kinetic == pytest.approx(coulomb, rel=0.05)
+    ran = run_moves(
+        "hybrid",
+        random_targets(8, 4),
+        1.0,
+        params=HEAVY_ON_WEAK,
+        seed=4,
+        start_m=250e-6,
+        model=model_from_profile(profile),
+    )
+    assert all(m.settled for m in ran.moves), [m.settle_s for m in ran.moves]
+
+
+def test_a_coil_weaker_than_the_static_friction_is_refused_with_both_figures() -> None:
+    weak = REF.replace(
+        force_constant_n_per_a=2.5,
+        back_emf_constant_vs_per_m=2.5,
+        coil_resistance_ohm=6.0,
+        coulomb_friction_n=3.5,
+        static_friction_n=4.5,
+    )
+    with pytest.raises(cm.CommissioningError) as refused:
+        commission_plant(weak, 0)
+    text = str(refused.value)
+    # 10 V over 6 ohm: 1.67 A, about 5 N at the nominal model's force constant
+    assert "breakaway forward: the table did not move at the amplifier's limit (10 V" in text
+    assert " A in the coil: about " in text and "static friction is more than" in text, text
