@@ -13,7 +13,6 @@ Compiled with numba, cached on disk, and run without the GIL so a server thread 
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 from numba import njit
 from numpy.typing import NDArray
 
@@ -23,6 +22,8 @@ from sim.physics import (
     MODEL_ELASTO_PLASTIC,
     STATE_SIZE,
     X_DOT,
+    X_TABLE,
+    XI,
     Z_BRISTLE,
     presliding_model,
     rhs,
@@ -242,11 +243,62 @@ def linear_propagators(
     aug = np.zeros((STATE_SIZE + 2, STATE_SIZE + 2))
     aug[:STATE_SIZE, :STATE_SIZE] = a
     aug[:STATE_SIZE, STATE_SIZE:] = b
+    # Shaft and table moved together change no force (the stack's spring sees X - xi): the
+    # exact propagator keeps that translation as it is, and so must the rounded one, or a table
+    # at rest 250 um out drifts by picometres a second.
+    rigid = np.zeros(STATE_SIZE)
+    rigid[XI] = rigid[X_TABLE] = 1.0
+    e = expm(aug * LINEAR_BASE_STEP_S)
     for level in range(LINEAR_LEVELS):
-        e = scipy.linalg.expm(aug * (LINEAR_BASE_STEP_S * 2**level))
         phi[level] = e[:STATE_SIZE, :STATE_SIZE]
+        phi[level][:, X_TABLE] = rigid - phi[level][:, XI]
         gamma[level] = e[:STATE_SIZE, STATE_SIZE:]
+        e = e @ e  # twice the step
     return phi, gamma, np.hstack([a, b])
+
+
+def expm(m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The matrix exponential: balanced by a diagonal similarity (the state's units differ by
+    ten orders of magnitude), then scaling and squaring a Taylor series (m / 2**s of 1-norm
+    under 1/4, where 18 terms leave an error below 1e-28 of it). Here rather than
+    scipy.linalg.expm, which it matches to 1e-12: importing scipy.linalg took 0.4 s of CPU in
+    every control loop process started."""
+    d = _balance(m)
+    b = m * d[None, :] / d[:, None]  # D^-1 m D
+    norm = float(np.abs(b).sum(axis=0).max())
+    s = max(0, int(np.ceil(np.log2(norm / 0.25)))) if norm > 0.25 else 0
+    x = b / 2.0**s
+    term = np.eye(m.shape[0])
+    out = term.copy()
+    for k in range(1, 19):
+        term = term @ x / k
+        out += term
+    for _ in range(s):
+        out = out @ out
+    return out * d[:, None] / d[None, :]  # D e^b D^-1
+
+
+def _balance(m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Powers of two d with the rows and columns of D^-1 m D of like norms (Parlett-Reinsch)."""
+    a = np.abs(m).copy()
+    np.fill_diagonal(a, 0.0)
+    d = np.ones(m.shape[0])
+    for _ in range(100):
+        done = True
+        for i in range(m.shape[0]):
+            c = float(a[:, i].sum())
+            r = float(a[i, :].sum())
+            if c == 0.0 or r == 0.0:
+                continue
+            f = 2.0 ** round(0.5 * np.log2(r / c))
+            if f != 1.0:
+                done = False
+                d[i] *= f
+                a[:, i] *= f
+                a[i, :] /= f
+        if done:
+            break
+    return d
 
 
 @njit(cache=True, nogil=True, inline="always")

@@ -219,3 +219,25 @@ def test_cutting_a_pulse_slews_the_pzt_down_from_where_it_is() -> None:
     stage.advance(10e-6 + 1e-9)
     assert stage.pzt_voltage_v == 0.0
     assert not stage.pulse_active
+
+
+def test_the_linear_steps_propagators_match_scipys_expm_and_keep_a_table_at_rest() -> None:
+    """The integrator's own matrix exponential (no scipy.linalg in a control loop's process)
+    against scipy.linalg.expm at every step level, on the reference and on a stiff stack."""
+    import scipy.linalg
+
+    from sim.integrator import LINEAR_BASE_STEP_S, LINEAR_LEVELS
+    from sim.physics import presliding_model
+
+    ref = StageParams.reference()
+    for params in (ref, ref.replace(pzt_stiffness_n_per_m=ref.pzt_stiffness_n_per_m * 2)):
+        a, b = presliding_model(params)
+        aug = np.zeros((8, 8))
+        aug[:6, :6], aug[:6, 6:] = a, b
+        phi, gamma, _ = linear_propagators(params)
+        for level in range(LINEAR_LEVELS):
+            want = scipy.linalg.expm(aug * LINEAR_BASE_STEP_S * 2**level)[:6]
+            got = np.hstack([phi[level], gamma[level]])
+            assert np.abs(got - want).max() <= 1e-12 * np.abs(want).max(), level
+        at_rest = np.array([250e-6, 0.0, 250e-6, 0.0, 0.0, 0.0])  # shaft and table 250 um out
+        assert np.abs(phi[-1] @ at_rest - at_rest).max() < 1e-17
