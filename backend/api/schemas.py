@@ -153,6 +153,7 @@ class ConfigView(BaseModel):
     limits: dict[str, LimitView] = Field(
         description="the range each setting may take (the soft limits: the sensor's range)"
     )
+    jog_speed_um_s: LimitView = Field(description="the speeds a continuous jog may take")
 
 
 class FaultRequest(BaseModel):

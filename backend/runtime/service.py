@@ -428,6 +428,11 @@ class ConsoleService:
                 key: {"min": limit.low, "max": limit.high, "unit": limit.unit}
                 for key, limit in SETTING_LIMITS.items()
             },
+            "jog_speed_um_s": {
+                "min": JOG_SPEED_UM_S.low,
+                "max": JOG_SPEED_UM_S.high,
+                "unit": JOG_SPEED_UM_S.unit,
+            },
         }
 
     def state(self, axis_name: str | None = None) -> dict[str, Any]:

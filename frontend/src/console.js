@@ -258,7 +258,7 @@ class Axis {
   startContinuous(sign) {
     const hold = this.hold;
     if (!hold) return;
-    const v = Math.min(this.stepUm() * 10, 5000) * sign;
+    const v = Math.min(this.stepUm() * 10, this.info.config.jog_speed_um_s.max) * sign;
     const params = { client: clientId, axis: this.name };
     if (leaseToken) params.lease = leaseToken;
     const ws = new WebSocket(socketUrl("/ws/jog", params));

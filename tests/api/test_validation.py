@@ -10,7 +10,7 @@ import httpx
 import pytest
 
 from backend.records import Mode
-from backend.runtime.commands import SETTING_LIMITS
+from backend.runtime.commands import JOG_SPEED_UM_S, SETTING_LIMITS
 from backend.runtime.console_config import AxisSpec, ConfigError
 from tests.api.conftest import (
     TOLERANCE_NM,
@@ -161,6 +161,11 @@ def test_a_setting_has_one_range_the_config_file_the_api_and_the_page_agree_on(
         key: {"min": limit.low, "max": limit.high, "unit": limit.unit}
         for key, limit in SETTING_LIMITS.items()
     }
+    # and the fastest continuous jog (the page's hold-to-jog runs at most at it)
+    jog = JOG_SPEED_UM_S
+    assert before["jog_speed_um_s"] == {"min": jog.low, "max": jog.high, "unit": "um/s"}
+    too_fast = api.post("/jog/continuous", json={"velocity_um_s": jog.high * 1.01})
+    assert too_fast.status_code == 422 and "velocity_um_s" in too_fast.text, too_fast.text
     try:
         for key, limit in limits.items():
             for end in (limit["min"], limit["max"]):
