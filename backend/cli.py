@@ -22,7 +22,15 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"piezo-console: error: {message}\n")
 
 
+# The environment variables the console reads, each the fallback of a flag: read here only.
 DATA_ENV = "PIEZO_CONSOLE_DATA"
+TOKEN_ENV = "PIEZO_CONSOLE_TOKEN"
+STORE_ENV = "PIEZO_CONSOLE_STORE"
+
+
+def _token(flag: str | None = None) -> str | None:
+    """The API token: the flag's, else PIEZO_CONSOLE_TOKEN's; "" is no token."""
+    return flag or os.environ.get(TOKEN_ENV) or None
 
 
 def _data_dir(given: str | None) -> tuple[Path, str]:
@@ -147,7 +155,7 @@ def _commission_live(args: argparse.Namespace) -> int:
                 f"{flag} is for a simulated stage; with --url the console writes the profile "
                 "in its own data directory"
             )
-    token = os.environ.get("PIEZO_CONSOLE_TOKEN") or None
+    token = _token()
     client = ConsoleClient(args.url, token=token, client_id="piezo-console commission")
     calls = client.axis(args.axis) if args.axis else client
     try:
@@ -390,7 +398,7 @@ def _serve(args: argparse.Namespace) -> int:
     asked_to_stop: list[int] = []
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda signum, _frame: asked_to_stop.append(signum))
-    token = args.token or os.environ.get("PIEZO_CONSOLE_TOKEN") or None
+    token = _token(args.token)
     try:
         loopback = ipaddress.ip_address(args.host).is_loopback
     except ValueError:
@@ -450,7 +458,7 @@ def _serve(args: argparse.Namespace) -> int:
         sock.bind((args.host, args.port))
     except OSError as exc:
         raise _UsageError(f"cannot listen on {args.host}:{args.port}: {exc.strerror}") from None
-    store_url = args.store or os.environ.get("PIEZO_CONSOLE_STORE") or stored.get("url")
+    store_url = args.store or os.environ.get(STORE_ENV) or stored.get("url")
     keep_mb = args.keep_mb if args.keep_mb is not None else stored.get("keep_mb", 0.0)
     keep_days = args.keep_days if args.keep_days is not None else stored.get("keep_days", 0.0)
     try:
@@ -574,7 +582,7 @@ def _ioc(args: argparse.Namespace) -> int:
             ipaddress.ip_address(address)
         except ValueError:
             raise _UsageError(f"--interfaces: {address!r} is not an IP address") from None
-    token = args.token or os.environ.get("PIEZO_CONSOLE_TOKEN") or None  # "" is no token
+    token = _token(args.token)
     from backend.client import ConsoleError
     from backend.ioc.server import serve
 
@@ -656,7 +664,7 @@ def _bench_realtime(args: argparse.Namespace) -> int:
     if args.url is not None:
         from backend.benchmarks.realtime import run_against
 
-        token = args.token or os.environ.get("PIEZO_CONSOLE_TOKEN")
+        token = _token(args.token)
         result = run_against(args.url, args.minutes, args.clients, args.hogs, token)
     else:
         result = run_bench(

@@ -2,8 +2,9 @@
 telemetry sample.
 
 Defined once here and derived everywhere else: the control loop writes samples with these
-columns, the recorder stores them, the WebSocket hub sends them, the API documents them and the
-Python client reads them. This module imports nothing (the client may use it without the server).
+columns, the recorder stores them, the WebSocket hub sends them, the API documents them, and
+the Python client, the IOC and the 3D scene take the move statuses and modes from here. This
+module imports nothing (the client may use it without the server).
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
-"""The app factory: the lifespan builds the console service (stage, control loop, recorder,
-audit log) and the telemetry hub, hangs them on app.state, and tears them down with the drives at
-zero. One uvicorn worker only: a second would start a second control loop on the same stage."""
+"""The app factory, around a console service the CLI has started (stage, control loops,
+recorder, audit log): the lifespan starts the telemetry hub (and the 3D scene), hangs them on
+app.state, and at the end closes the service with the drives at zero. One uvicorn worker only: a
+second would start a second control loop on the same stage."""
 
 from __future__ import annotations
 

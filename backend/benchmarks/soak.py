@@ -174,7 +174,9 @@ def _killed_mid_move(data_dir: Path) -> dict[str, Any]:
         "status_after_restart": cut["status"],
         "last_state_time_s": last["time_s"],
         "recorded_until_s": recorded_until,
-        "lost_s": last["time_s"] - recorded_until,
+        # The recorder may persist a sample or two after the last state was read (the kill
+        # comes a moment later): nothing lost then, not a negative loss (-0.001 s failed a test).
+        "lost_s": max(0.0, last["time_s"] - recorded_until),
     }
 
 

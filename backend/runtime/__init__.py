@@ -1,1 +1,4 @@
-"""The control loop in its own thread, its telemetry ring, the recorder and the audit log."""
+"""The console's runtime: each axis's control loop in a process of its own (the servo, the
+clock, the shared state and telemetry ring it writes), the host side that commands it and watches
+it, the recorder, the store and the audit log, commissioning, and the console service the API
+calls."""
