@@ -44,17 +44,28 @@ class Caller:
 
 
 class ControlLease:
-    def __init__(self, audit: Audit, idle_s: float = LEASE_IDLE_S) -> None:
+    """`clock`: the time idleness is measured on (monotonic: a wall clock set back would keep
+    an idle lease); `wall`: the time "since" is shown in. Both passed in, so a test runs them."""
+
+    def __init__(
+        self,
+        audit: Audit,
+        idle_s: float = LEASE_IDLE_S,
+        clock: Callable[[], float] = time.monotonic,
+        wall: Callable[[], float] = time.time,
+    ) -> None:
         self._audit = audit
         self._idle_s = idle_s
+        self._clock, self._wall = clock, wall
         self._lock = threading.Lock()  # held for a few comparisons, never across I/O
         self.holder: str | None = None
         self._token: str | None = None
         self.since_wall = 0.0
-        self.last_used_wall = 0.0
+        self._since = 0.0
+        self._last_used = 0.0
 
     def _expire(self, now: float) -> None:
-        if self.holder is not None and now - self.last_used_wall > self._idle_s:
+        if self.holder is not None and now - self._last_used > self._idle_s:
             self._audit.record(self.holder, "lease expired", "released")
             self.holder = self._token = None
 
@@ -75,13 +86,14 @@ class ControlLease:
     def _give(self, caller: Caller, now: float) -> str:
         token = secrets.token_urlsafe(18)
         self.holder, self._token = caller.name, token
-        self.since_wall = self.last_used_wall = now
+        self._since = self._last_used = now
+        self.since_wall = self._wall()
         return token
 
     def check(self, caller: Caller, command: str) -> None:
         """The caller may command: it holds the lease, or takes it now (nobody holds it). A
         refusal is audited with the command it refused."""
-        now = time.time()
+        now = self._clock()
         granted = None
         refusal = None
         with self._lock:
@@ -89,7 +101,7 @@ class ControlLease:
             if self.holder is None:
                 granted = self._give(caller, now)
             elif self._holds(caller):
-                self.last_used_wall = now
+                self._last_used = now
             else:
                 refusal, holder = self._refusal(), self.holder
         if refusal is not None:
@@ -100,7 +112,7 @@ class ControlLease:
             caller.grant(granted)
 
     def acquire(self, caller: Caller, takeover: bool = False) -> dict[str, Any]:
-        now = time.time()
+        now = self._clock()
         with self._lock:
             self._expire(now)
             previous = self.holder
@@ -135,13 +147,14 @@ class ControlLease:
 
     def info(self, caller: Caller | None = None) -> dict[str, Any]:
         """Who holds control and since when; `yours`: the caller carries the holder's token."""
+        now = self._clock()
         with self._lock:
-            self._expire(time.time())
-            holder, since = self.holder, self.since_wall
+            self._expire(now)
+            holder, since, since_wall = self.holder, self._since, self.since_wall
             yours = caller is not None and self._holds(caller)
         return {
             "holder": holder,
-            "since_s": (time.time() - since) if holder else None,
-            "since_wall": since if holder else None,
+            "since_s": (now - since) if holder else None,
+            "since_wall": since_wall if holder else None,
             "yours": yours,
         }
