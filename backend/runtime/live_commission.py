@@ -23,7 +23,7 @@ from backend.control.model import NominalModel
 from backend.control.stage_profile import model_from_profile
 from backend.hardware.stage import TICK_S
 from backend.records import Mode, MoveStatus
-from backend.runtime.axis import Axis, NoAnswer
+from backend.runtime.axis import Axis, MoveRecord, NoAnswer
 from backend.runtime.commission import Commissioning, CommissioningStopped
 
 CLIENT = "commissioning"  # the client name of the validation moves (in the moves' log)
@@ -93,7 +93,9 @@ class LiveBench:
             while not record.finished and time.monotonic() < deadline:
                 time.sleep(0.01)
             self._check("validation")
-            if record.status in (MoveStatus.STOPPED, MoveStatus.FAILED):
+            if record.status is MoveStatus.FAILED and self.axis.state().mode is Mode.FAULT:
+                self._reset_after(record)  # the model's failure: what validation measures
+            elif record.status in (MoveStatus.STOPPED, MoveStatus.FAILED):
                 raise CommissioningStopped(
                     f"commissioning stopped in validation: move {record.move_id} "
                     f"{record.status} ({record.reason})"
@@ -104,6 +106,19 @@ class LiveBench:
             self.stage_s += min(took, window_s + 2.0)
             times.append(took if took <= window_s else 2.0 * window_s)
         return times
+
+    def _reset_after(self, record: MoveRecord) -> None:
+        """A validation move the model drove into a fault (table stuck, following error): the
+        move counts as not settled, the fault is reset and validation goes on, as it does in
+        lockstep. A fault the reset cannot clear (the stage's own) stops commissioning."""
+        self.on_step(f"validation: move {record.move_id} failed ({record.reason}); reset")
+        answer = self.axis.reset()
+        if not answer.ok:
+            raise CommissioningStopped(
+                f"commissioning stopped in validation: move {record.move_id} failed "
+                f"({record.reason}) and the reset was refused: {answer.reason}"
+            )
+        self._wait_rest()
 
     def _wait_rest(self, timeout_s: float = 6.0) -> None:
         """Until the last move has ended (one that did not settle runs to its timeout)."""
