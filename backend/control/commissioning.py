@@ -164,11 +164,17 @@ def rest(ticks: int = REST_TICKS) -> Experiment:
 
 
 def breakaway(
-    model: NominalModel, direction: float, dt_s: float, start_n: float = 0.0
+    model: NominalModel,
+    direction: float,
+    dt_s: float,
+    start_n: float = 0.0,
+    force_constant_n_per_a: float = 0.0,
 ) -> Experiment:
     """Ramp the thrust (in volts, quasi-statically V = R I) from `start_n` until the table
     slides; hold it SLIDE_HOLD_TICKS; release; wait until it has stood still for 30 ms. (A
-    repeat starts part of the way up: only a ramp from zero shows the presliding stiffness.)"""
+    repeat starts part of the way up: only a ramp from zero shows the presliding stiffness.)
+    `force_constant_n_per_a`: the coil's as measured (0: the model's), for a refusal's text."""
+    kv = force_constant_n_per_a or model.force_constant_n_per_a
     volts_per_n = model.resistance_ohm / model.force_constant_n_per_a
     limit = model.vcm_voltage_limit_v
     trace = Trace()
@@ -194,9 +200,8 @@ def breakaway(
             raise CommissioningError(
                 f"breakaway {'forward' if direction > 0 else 'backward'}: the table did not "
                 f"move at the amplifier's limit ({limit:g} V, {amps:.3g} A in the coil: about "
-                f"{amps * model.force_constant_n_per_a:.2f} N at the model's "
-                f"{model.force_constant_n_per_a:g} N/A) for 1 s: its static friction is more "
-                "than the coil can give, or the guide is jammed"
+                f"{amps * kv:.2f} N at {kv:.3g} N/A) for 1 s: its static friction is more than "
+                "the coil can give, or the guide is jammed"
             )
         if direction * (reading.position_m - x0) > 50e-6:  # crept that far: not presliding
             raise CommissioningError(
@@ -320,12 +325,13 @@ def _pulse_step(v: float, amplitude: float) -> Generator[Drive, Any, tuple[float
 
 def experiment(kind: str, model: NominalModel, dt_s: float, args: tuple[float, ...]) -> Experiment:
     """One experiment by name, as the sequence asks a stage (in lockstep or a live loop) for it:
-    rest (), breakaway (direction, start_n), coil (volts), pulses (hold_v, direction),
+    rest (), breakaway (direction, start_n[, force constant]), coil (volts), pulses (hold_v,
+    direction),
     slide (direction, volts, offset_a, current_a)."""
     if kind == "rest":
         return rest()
     if kind == "breakaway":
-        return breakaway(model, args[0], dt_s, args[1])
+        return breakaway(model, args[0], dt_s, args[1], args[2] if len(args) > 2 else 0.0)
     if kind == "coil":
         return coil_steps(args[0])
     if kind == "pulses":

@@ -207,6 +207,8 @@ class Commissioning:
         self.config = config
         self.model = model or NominalModel.reference()
         self.progress = progress
+        kv = self.vcm.get("force_constant_n_per_a")
+        self._kv = kv.value if kv is not None else self.model.force_constant_n_per_a
 
     @classmethod
     def lockstep(
@@ -235,7 +237,7 @@ class Commissioning:
             if abs(distance) <= within_m:
                 return shots
             direction = 1.0 if distance > 0 else -1.0
-            shots.append(self.bench.run("centring", "breakaway", (direction, 0.0)))
+            shots.append(self.bench.run("centring", "breakaway", (direction, 0.0, self._kv)))
         raise CommissioningStopped(
             f"commissioning could not bring the table to {target_m * 1e6:.0f} um in 12 breakaway "
             f"shots (it is at {self.bench.position_m * 1e6:.1f} um)"
@@ -264,7 +266,7 @@ class Commissioning:
             start_n = 0.0
             if k >= 2:  # a repeat starts at 60 % of the first shot's breakaway that way
                 start_n = 0.6 * kv * _broke_current(shots[k - 2], offset)
-            shots.append(self.bench.run("breakaway", "breakaway", (direction, start_n)))
+            shots.append(self.bench.run("breakaway", "breakaway", (direction, start_n, kv)))
         # The coil: steps of under half the static friction's current, the table held.
         broke_current = min(_broke_current(s, offset) for s in shots)
         volts = 0.4 * broke_current * m.resistance_ohm

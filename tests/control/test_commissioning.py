@@ -267,6 +267,7 @@ def test_a_coil_weaker_than_the_static_friction_is_refused_with_both_figures() -
     with pytest.raises(cm.CommissioningError) as refused:
         commission_plant(weak, 0)
     text = str(refused.value)
-    # 10 V over 6 ohm: 1.67 A, about 5 N at the nominal model's force constant
+    # 10 V over 6 ohm: 1.67 A, 4.2 N at the force constant the VCM's bench measured
     assert "breakaway forward: the table did not move at the amplifier's limit (10 V" in text
-    assert " A in the coil: about " in text and "static friction is more than" in text, text
+    assert "1.67 A in the coil: about 4.1" in text and "at 2.5 N/A" in text, text
+    assert "static friction is more than the coil can give" in text, text
