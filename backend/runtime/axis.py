@@ -237,6 +237,13 @@ class Axis:
         return ended
 
     def _ask(self, make: Callable[[int], cmd.Command], timeout_s: float = ANSWER_TIMEOUT_S) -> Any:
+        if self.lost is not None and not self.loop.alive:
+            # A lost loop being replaced hears nothing until it is back (on a busy host, more
+            # than the answer's timeout): say so at once rather than after it.
+            raise NoAnswer(
+                f"axis {self.name}: the control loop is being started again ({self.lost}); "
+                "ask again once it is back (GET /diagnostics: loop_alive)"
+            )
         cmd_id = next(self._ids)
         done = threading.Event()
         box: list[Any] = []

@@ -173,17 +173,22 @@ def _still(api: httpx.Client, axis: str = "x") -> float:
 
 
 def _at_rest(api: httpx.Client, axis: str = "x") -> None:
-    deadline = time.monotonic() + 10.0
+    """Reset through the IOC (which holds the lease) until the axis rests, as an operator
+    would: a reset refused while a replaced loop is starting again is asked again. (A reset
+    sent then waited 2 s for the loop and the CA write timed out: a chance failure with two
+    CPU hogs.)"""
+    from caproto import CaprotoTimeoutError, ErrorResponseReceived
+    from caproto.sync.client import write
+
+    deadline = time.monotonic() + 20.0
     while time.monotonic() < deadline:
         state = api.get(f"/axes/{axis}/state").json()
         if state["mode"] in ("idle", "holding"):
             return
-        if state["mode"] in ("fault", "estop"):
-            from caproto.sync.client import write
-
-            write(
-                f"{PREFIX}RESET", 1, notify=True, repeater=False
-            )  # through the IOC, which holds the lease
+        back = api.get(f"/axes/{axis}/diagnostics").json()["loop_alive"]
+        if state["mode"] in ("fault", "estop") and back:
+            with contextlib.suppress(ErrorResponseReceived, CaprotoTimeoutError):
+                write(f"{PREFIX}RESET", 1, notify=True, repeater=False, timeout=5.0)
         time.sleep(0.05)
     raise AssertionError(f"axis {axis} not at rest: {state}")
 
