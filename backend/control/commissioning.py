@@ -74,6 +74,7 @@ BACK_M = 10e-6  # a table released springs back its presliding (a few um): not a
 # slowly at its breakaway thrust), slides of their own follow, a pair at a time: a step of
 # SLIDE_OVER_STATIC times the static friction measured (at most SLIDE_DRIVE_FRACTION of the
 # drive limit) until the table has gone SLIDE_DISTANCE_M, then released to brake.
+COIL_SERIES = 3  # coil steps, while their fit is too uncertain, at most this many series
 SLIDE_OVER_STATIC = 1.4
 SLIDE_DRIVE_FRACTION = 0.95
 SLIDE_DISTANCE_M = 100e-6
@@ -141,6 +142,19 @@ class Trace:
         self.current_a.append(float(reading.coil_current_a))
         self.vcm_v.append(vcm_v)
         self.applied_v.append(float(reading.vcm_voltage_v))
+
+    @classmethod
+    def joined(cls, traces: list[Trace]) -> Trace:
+        """One trace of several experiments, one after another (runs() breaks it where the
+        stage's clock jumped between them)."""
+        out = cls()
+        for t in traces:
+            out.position_m += t.position_m
+            out.current_a += t.current_a
+            out.vcm_v += t.vcm_v
+            out.applied_v += t.applied_v
+            out.time_s += t.time_s
+        return out
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return np.array(self.position_m), np.array(self.current_a), np.array(self.vcm_v)

@@ -245,7 +245,6 @@ class Commissioning:
 
     def measure(self) -> dict[str, cm.Measured]:
         m = self.model
-        dt = self.bench.tick_s
         middle = 0.5 * (self.config.soft_min_m + self.config.soft_max_m)
         out: dict[str, cm.Measured] = {}
 
@@ -270,8 +269,7 @@ class Commissioning:
         # The coil: steps of under half the static friction's current, the table held.
         broke_current = min(_broke_current(s, offset) for s in shots)
         volts = 0.4 * broke_current * m.resistance_ohm
-        coil = self.bench.run("coil", "coil", (volts,))
-        report("coil", cm.fit_coil(coil["trace"], offset, dt))
+        report(*self._coil(volts, offset))
         r_ohm = out["coil_resistance_ohm"].value
         if self.vcm:
             report("vcm", self.vcm)
@@ -293,6 +291,24 @@ class Commissioning:
             volts = hold * friction * r_ohm / kv
             report(*self._pulse_law(volts, direction, name, resolution, middle))
         return out
+
+    def _coil(self, volts: float, offset_a: float) -> tuple[str, dict[str, cm.Measured]]:
+        """The coil's R and L from its steps, and while their fit is too uncertain (a stage of
+        little friction steps its coil by a few current counts), the steps again, up to
+        cm.COIL_SERIES series fitted together."""
+        dt = self.bench.tick_s
+        traces: list[cm.Trace] = []
+        fit: dict[str, cm.Measured] = {}
+        for series in range(1, cm.COIL_SERIES + 1):
+            step = "coil" if series == 1 else f"coil, steps {series}"
+            traces.append(self.bench.run(step, "coil", (volts,))["trace"])
+            fit = cm.fit_coil(cm.Trace.joined(traces), offset_a, dt)
+            problem = cm.fit_problem(fit)
+            if problem is None:
+                return step, fit
+            if self.progress and series < cm.COIL_SERIES:
+                self.progress(f"coil: {problem}; the steps again ({series + 1} series)", {})
+        return f"coil, steps {cm.COIL_SERIES}", fit  # check_fits names what is still poor
 
     def _sliding(
         self,

@@ -271,3 +271,16 @@ def test_a_coil_weaker_than_the_static_friction_is_refused_with_both_figures() -
     assert "breakaway forward: the table did not move at the amplifier's limit (10 V" in text
     assert "1.67 A in the coil: about 4.1" in text and "at 2.5 N/A" in text, text
     assert "static friction is more than the coil can give" in text, text
+
+
+def test_a_coil_of_little_friction_is_measured_with_its_steps_again() -> None:
+    """Stage 13 of `bench commission --family 40 --seed 1`: 1.1 N of friction, so its coil steps
+    (under half the breakaway current) move the current by a few monitor counts, and the fit of
+    its inductance was "10 % uncertain, at most 10 % is used": commissioning refused it."""
+    stage = family_plants(40, seed=1)[0]["stage 13"]
+    steps: list[str] = []
+    profile = commission_plant(stage, 0, progress=lambda step, _: steps.append(step))
+    assert any(s.startswith("coil: coil_inductance_h") and "the steps again" in s for s in steps)
+    inductance = profile.measured["coil_inductance_h"]
+    assert inductance.value == pytest.approx(stage.coil_inductance_h, rel=0.1), inductance
+    assert inductance.uncertainty <= 0.1 * inductance.value
