@@ -66,6 +66,9 @@ class S(enum.IntEnum):
 
 
 N_SLOTS = 32
+# Plain ints for the loop's writes each tick: indexing numpy with an IntEnum member goes through
+# its __index__ (about 0.5 us a time, 30 a tick).
+_VERSION, _LAG_COUNT, _HEARTBEAT = int(S.VERSION), int(S.LAG_COUNT), int(S.HEARTBEAT)
 _BELLS = 4  # estop requests, stop requests
 
 
@@ -198,11 +201,13 @@ class AxisShared:
         # middle of one left it odd, and counting on from there made its replacement's writes
         # even (read as consistent half-written: mode fault, no fault text) and its rest odd
         # (every read waited out READ_PATIENCE_S for the copy before).
-        s[S.VERSION] = 2.0 * (s[S.VERSION] // 2.0) + 1.0
+        version = float(s[_VERSION])
+        s[_VERSION] = 2.0 * (version // 2.0) + 1.0
         return s
 
     def end_write(self) -> None:
-        self._state[S.VERSION] += 1.0
+        s = self._state
+        s[_VERSION] = float(s[_VERSION]) + 1.0
 
     def write_text(self, text: str | None) -> None:
         """The fault's text (between begin_write and end_write)."""
@@ -214,13 +219,13 @@ class AxisShared:
         self._state[S.TEXT_LEN] = len(data)
 
     def add_lag(self, lag_s: float) -> None:
-        n = int(self._state[S.LAG_COUNT])
+        n = int(self._state[_LAG_COUNT])
         self._lags[n % LAG_HISTORY] = lag_s
-        self._state[S.LAG_COUNT] = n + 1
+        self._state[_LAG_COUNT] = n + 1
 
     def set_heartbeat(self, now_mono: float) -> None:
         """The loop is alive (written between snapshots, while it waits on a board)."""
-        self._state[S.HEARTBEAT] = now_mono
+        self._state[_HEARTBEAT] = now_mono
 
     def clear_heartbeat(self) -> None:
         """The server, while no loop runs: forget the last one's heartbeat."""

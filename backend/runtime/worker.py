@@ -101,6 +101,38 @@ class StallReplay:
     replay: dict[str, Any]
 
 
+def _block(*slots: S) -> slice:
+    """The state's slots _publish writes in one go: consecutive in S (checked at import)."""
+    first = int(slots[0])
+    if [int(x) for x in slots] != list(range(first, first + len(slots))):
+        raise ImportError(f"the slots {[x.name for x in slots]} are not consecutive in S")
+    return slice(first, first + len(slots))
+
+
+# One slice assignment each, in _publish's order: written an item at a time, indexed by the
+# IntEnum S, the state cost 19 us a tick, as much as the servo's tick and the simulator's.
+_BLOCK_A = _block(
+    S.MODE,
+    S.POSITION_M,
+    S.TARGET_M,
+    S.CURRENT_A,
+    S.VCM_V,
+    S.PZT_V,
+    S.TIME_S,
+    S.PULSES,
+    S.IN_POSITION,
+    S.FAULTS,
+    S.LAG_S,
+    S.OVERRUNS,
+    S.ITERATIONS,
+    S.HEARTBEAT,
+    S.ESTOP_SEEN,
+    S.STOP_SEEN,
+)
+_BLOCK_B = _block(S.PID, S.TICKS, S.MAX_BATCH, S.LATE_EXCHANGES, S.PULSES_DROPPED, S.HORIZON_TICKS)
+_BLOCK_C = _block(S.READY, S.VELOCITY_M_S)
+
+
 def build_stage(spec: StageSpec, host_realtime: bool = True) -> Stage:
     """The stage a spec names; host_realtime: whether this process got real-time priority (a
     board's default command horizon is longer where it did not)."""
@@ -381,33 +413,37 @@ class _Clock:
             self.outbox.put(cmd.MoveReleased(move.move_id, due_mono))
 
     def _publish(self, lag_s: float, now_mono: float) -> None:
-        servo, shared = self.servo, self.shared
+        servo, shared, stage = self.servo, self.shared, self.stage
+        ctrl = servo.controller
         s = shared.begin_write()
-        s[S.MODE] = servo.mode.code
-        s[S.POSITION_M] = servo.position_m
-        s[S.TARGET_M] = servo.target_m
-        s[S.CURRENT_A] = servo.current_a
-        s[S.VCM_V] = servo.vcm_voltage_v
-        s[S.PZT_V] = servo.pzt_voltage_v
-        s[S.TIME_S] = servo.time_s
-        s[S.PULSES] = servo.controller.pulses
-        s[S.IN_POSITION] = 1.0 if servo.in_position else 0.0
-        s[S.FAULTS] = servo.faults
-        s[S.LAG_S] = lag_s
-        s[S.OVERRUNS] = self.overruns
-        s[S.ITERATIONS] = self.iterations
-        s[S.HEARTBEAT] = now_mono
-        s[S.ESTOP_SEEN] = self.estop_seen
-        s[S.STOP_SEEN] = self.stop_seen
-        s[S.PID] = self.pid
-        s[S.TICKS] = self.ticks
-        s[S.MAX_BATCH] = self.max_batch
-        s[S.LATE_EXCHANGES] = self.late
-        s[S.PULSES_DROPPED] = self.stage.pulses_dropped
-        s[S.HORIZON_TICKS] = self.stage.horizon_ticks
-        s[S.READY] = 1.0
-        v = servo.controller.velocity_m_per_s
-        s[S.VELOCITY_M_S] = v if math.isfinite(v) else 0.0
+        v = ctrl.velocity_m_per_s
+        s[_BLOCK_A] = (
+            servo.mode.code,
+            servo.position_m,
+            servo.target_m,
+            servo.current_a,
+            servo.vcm_voltage_v,
+            servo.pzt_voltage_v,
+            servo.time_s,
+            ctrl.pulses,
+            1.0 if servo.in_position else 0.0,
+            servo.faults,
+            lag_s,
+            self.overruns,
+            self.iterations,
+            now_mono,
+            self.estop_seen,
+            self.stop_seen,
+        )
+        s[_BLOCK_B] = (
+            self.pid,
+            self.ticks,
+            self.max_batch,
+            self.late,
+            stage.pulses_dropped,
+            stage.horizon_ticks,
+        )
+        s[_BLOCK_C] = (1.0, v if math.isfinite(v) else 0.0)
         if servo.fault_changed:
             shared.write_text(servo.fault)
             servo.fault_changed = False
