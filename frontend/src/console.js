@@ -563,11 +563,18 @@ function showBanner() {
 setInterval(showConnection, 250);
 
 // GET /axes: each axis's state (pulses, fault, in position) and config, 5 times a second.
+// Bumped as an Apply is sent and when it is answered: a GET /axes sent before the answer
+// carries the config from before it, and taking that made the next Apply send again what the
+// last had applied (seen in CI: "applied to x: tolerance_nm, move_timeout_s").
+let settingsGen = 0;
 async function pollAxes() {
+  const gen = settingsGen;
   try {
     for (const info of await api("GET", "/axes")) {
       const a = axes.get(info.name);
-      if (a) a.info = info;
+      if (!a) continue;
+      if (gen !== settingsGen) info.config = a.info.config;
+      a.info = info;
     }
     if (tab === "settings") fillSettings(false);
   } catch (_) { /* the connection indicator says it */ }
@@ -859,7 +866,9 @@ form.addEventListener("submit", async (ev) => {
   }
   if (!Object.keys(out).length) { $("settings-status").textContent = "nothing changed"; return; }
   try {
+    settingsGen += 1;
     a.info.config = await api("PATCH", a.path("/config"), out);
+    settingsGen += 1;
     fillSettings(true);
     $("settings-status").textContent = `applied to ${a.name}: ${Object.keys(out).join(", ")}`;
   } catch (e) {
