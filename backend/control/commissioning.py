@@ -228,13 +228,18 @@ def breakaway(
             break
         reading = yield (v, 0.0)
         trace.add(reading, v)
+    yield from _until_still(trace)
+    return {"trace": trace, "broke_at": broke_at, "direction": direction, "start_n": start_n}
+
+
+def _until_still(trace: Trace) -> Generator[Drive, Any, None]:
+    """Drives at zero until the table has stood still (within 20 nm a tick) for 30 ms."""
     still = 0
     while still < 30:
         reading = yield (0.0, 0.0)
         trace.add(reading, 0.0)
         xs = trace.position_m
         still = still + 1 if abs(xs[-1] - xs[-2]) < 20e-9 else 0
-    return {"trace": trace, "broke_at": broke_at, "direction": direction, "start_n": start_n}
 
 
 def slide(
@@ -268,12 +273,7 @@ def slide(
             break
         reading = yield (-direction * limit, 0.0)
         trace.add(reading, -direction * limit)
-    still = 0
-    while still < 30:
-        reading = yield (0.0, 0.0)
-        trace.add(reading, 0.0)
-        xs = trace.position_m
-        still = still + 1 if abs(xs[-1] - xs[-2]) < 20e-9 else 0
+    yield from _until_still(trace)
     return {"trace": trace, "direction": direction}
 
 
