@@ -82,12 +82,13 @@ def run_bench(
     }
 
     say("paper scenario, hybrid tuning")
-    walls = []
-    for _ in range(3):
-        hybrid = run_moves("hybrid", targets, windows, seed=0)
-        walls.append(hybrid.wall_time_s)
+    runs = sorted(
+        (run_moves("hybrid", targets, windows, seed=0) for _ in range(3)),
+        key=lambda run: run.wall_time_s,
+    )
+    hybrid = runs[1]  # the median of three: the figures below are its
     fwd, back = hybrid.moves
-    wall = float(np.median(walls))
+    wall = hybrid.wall_time_s
     out["hybrid_paper"] = {
         "forward_settle_s": fwd.settle_s,
         "backward_settle_s": back.settle_s,
@@ -106,6 +107,8 @@ def run_bench(
         "sim_time_s": hybrid.sim_time_s,
         "wall_time_s": wall,
         "real_time_factor": hybrid.sim_time_s / wall,
+        "servo_tick_us": _cost_us(hybrid.servo_ns),
+        "stage_step_us": _cost_us(hybrid.stage_ns),
     }
 
     say(f"hybrid, {random_count} random moves, seed 1")
@@ -152,6 +155,13 @@ def run_bench(
     return out
 
 
+def _cost_us(ns: np.ndarray) -> dict[str, float]:
+    return {
+        "p50": float(np.percentile(ns, 50)) / 1e3,
+        "p99": float(np.percentile(ns, 99)) / 1e3,
+    }
+
+
 def _p95(moves: list[MoveMetrics]) -> float | None:
     got = [m.settle_s for m in moves if m.settle_s is not None]
     return float(np.percentile(got, 95)) if got else None
@@ -195,6 +205,9 @@ def format_table(r: dict[str, Any]) -> str:
         f"pid baseline (VCM only), 50 moves: {100 * pid['settled_within_10_nm']:.0f}% settled to "
         f"10 nm; median |final error| {pid['median_abs_final_error_nm']:.0f} nm, worst "
         f"{pid['max_abs_final_error_nm']:.0f} nm",
-        f"speed: paper scenario, hybrid: {sp['real_time_factor']:.0f}x real time  [>= 50x]",
+        f"speed: paper scenario, hybrid: {sp['real_time_factor']:.0f}x real time  [>= 60x]",
+        f"  servo tick {sp['servo_tick_us']['p50']:.1f} us median [<= 12 us], "
+        f"p99 {sp['servo_tick_us']['p99']:.1f} us; simulated stage's step "
+        f"{sp['stage_step_us']['p50']:.1f} us median, p99 {sp['stage_step_us']['p99']:.1f} us",
     ]
     return "\n".join(lines)

@@ -41,6 +41,10 @@ class RunResult:
     moves: list[MoveMetrics]
     telemetry: Telemetry
     events: list[cmd.Event] = field(default_factory=list)
+    # Per tick, ns of the machine's time: the servo's tick (safety, controller, move, plan,
+    # telemetry sample) and the simulated stage's step (the physics 1 ms on, the next reading).
+    servo_ns: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    stage_ns: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def as_dict(self, scenario: str) -> dict[str, Any]:
         return {
@@ -86,6 +90,9 @@ def run_moves(
     stage.collect()
     servo.observe(readings[0])
     moves: list[MoveMetrics] = []
+    servo_ns = np.zeros(total, np.int64)
+    stage_ns = np.zeros(total, np.int64)
+    clock = time.perf_counter_ns
     k = 0
     wall0 = time.perf_counter()
     for j, (target, n) in enumerate(zip(targets_m, ticks_per, strict=True)):
@@ -95,10 +102,14 @@ def run_moves(
         if servo.mode.latched:  # as an operator would: reset, then the next move
             servo.command(cmd.Reset(j))
         servo.command(cmd.Move(f"move-{j}", target))
-        for _ in range(n):
+        for i in range(k, k + n):
+            t0 = clock()
             servo.tick(readings[0])
+            t1 = clock()
             stage.advance()
             stage.collect()
+            servo_ns[i] = t1 - t0
+            stage_ns[i] = clock() - t1
         k += n
         _, c = ring.read(first, n)
         moves.append(
@@ -117,7 +128,9 @@ def run_moves(
     wall = time.perf_counter() - wall0
     _, columns = ring.read(0, total)
     columns.pop("seq")
-    return RunResult(controller_name, k * TICK_S, wall, moves, Telemetry(columns), events)
+    return RunResult(
+        controller_name, k * TICK_S, wall, moves, Telemetry(columns), events, servo_ns, stage_ns
+    )
 
 
 def warm_up(params: Any = None) -> None:
