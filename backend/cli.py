@@ -292,6 +292,22 @@ def _bench_control(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench_limit(args: argparse.Namespace) -> int:
+    from backend.scenario.limit import format_table, run_limit
+
+    if not 1 <= args.random_count <= 10_000:
+        raise _UsageError(f"--random-count must be 1..10000, got {args.random_count}")
+    plant = _load_plant(args.plant)
+    model = _load_profile_model(args.profile)
+
+    def say(what: str) -> None:
+        print(f"  ... {what}", file=sys.stderr, flush=True)
+
+    result = run_limit(plant, model, args.random_count, args.seed, progress=say)
+    _print_json_or_table(result, args.json, format_table(result))
+    return 0
+
+
 def _bench_server(args: argparse.Namespace) -> int:
     from backend.benchmarks.server import format_table, run_bench
 
@@ -810,6 +826,28 @@ def build_parser() -> argparse.ArgumentParser:
         help="random moves per robustness plant (default 50)",
     )
     b_ctl.set_defaults(run=_bench_control)
+
+    b_lim = bench_sub.add_parser(
+        "limit",
+        help="the least time each move can take on the stage (a lower bound), beside the "
+        "default controller's",
+        description="The least time a move can take on the stage's model: the rough phase as "
+        "a minimum-time problem on the 1 ms drive grid (drive voltage and amplifier current "
+        "limits, coil inductance and resistance, back-EMF, damping, any friction between the "
+        "Coulomb and the static; the table at rest within a PZT pulse's largest step of the "
+        "target), plus the least time after one PZT pulse before the table is at rest. Printed "
+        "per move beside the default controller's settle time on the stage, with the ratio.",
+    )
+    b_lim.add_argument("--json", action="store_true", help="print one JSON object")
+    b_lim.add_argument("--plant", metavar="FILE", help="a plant file (default: the reference)")
+    b_lim.add_argument(
+        "--profile",
+        metavar="FILE",
+        help="a stage profile: the bound on its model, the controller built on it",
+    )
+    b_lim.add_argument("--random-count", type=int, default=200, help="random moves (default 200)")
+    b_lim.add_argument("--seed", type=int, default=1, help="the random moves' seed (default 1)")
+    b_lim.set_defaults(run=_bench_limit)
 
     b_jog = bench_sub.add_parser(
         "jog", help="continuous jogs: how straight at their speed, how far after a Stop"

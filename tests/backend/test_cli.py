@@ -168,6 +168,16 @@ def test_commission_writes_a_profile_and_will_not_overwrite_one(tmp_path: Path) 
     assert result["model"] in ("commissioned", "nominal")
     again = run("commission", "--out", str(out))
     assert again.returncode == 2 and "--out" in again.stderr and "exists" in again.stderr
+    # The profile's model is what `bench limit --profile` bounds the moves on.
+    limit = run("bench", "limit", "--profile", str(out), "--random-count", "3", "--json")
+    assert limit.returncode == 0, limit.stderr
+    bound = json.loads(limit.stdout)
+    assert bound["model"] == "profile" and len(bound["random"]["each"]) == 3
+    for move in bound["paper"]:
+        assert 0.02 < move["bound_s"] < move["settle_s"], move
+        assert move["ratio"] == pytest.approx(move["settle_s"] / move["bound_s"])
+    refused = run("bench", "limit", "--random-count", "0")
+    assert refused.returncode == 2 and "--random-count must be 1..10000" in refused.stderr
 
 
 def test_bench_jog_shows_slow_jogs_straight_and_stops_where_they_were() -> None:
