@@ -228,6 +228,16 @@ def breakaway(
             break
         reading = yield (v, 0.0)
         trace.add(reading, v)
+    # Released with its L/R alone, a slow coil pushed on past the kinetic friction: on a light
+    # table with static friction 1.29 times kinetic and a 54 ms coil, a shot from 0 um slid to
+    # 367 um, and the next one back ran into the soft limit. The drive limit the other way
+    # until the current is down to a tenth of the breakaway's brakes it (as a slide's).
+    released_a = abs(reading.coil_current_a)
+    for _ in range(200):
+        if direction * reading.coil_current_a < 0.1 * released_a:
+            break
+        reading = yield (-direction * limit, 0.0)
+        trace.add(reading, -direction * limit)
     yield from _until_still(trace)
     return {"trace": trace, "broke_at": broke_at, "direction": direction, "start_n": start_n}
 

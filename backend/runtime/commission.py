@@ -237,7 +237,11 @@ class Commissioning:
             if abs(distance) <= within_m:
                 return shots
             direction = 1.0 if distance > 0 else -1.0
-            shots.append(self.bench.run("centring", "breakaway", (direction, 0.0, self._kv)))
+            # After the first shot, the ramp starts part of the way up (as the repeated
+            # breakaway shots do): braked, a shot slides 60-110 um, and the ramp from zero
+            # took most of each shot's 1.5-3 s.
+            start_n = 0.6 * self._kv * _broke_current(shots[-1], 0.0) if shots else 0.0
+            shots.append(self.bench.run("centring", "breakaway", (direction, start_n, self._kv)))
         raise CommissioningStopped(
             f"commissioning could not bring the table to {target_m * 1e6:.0f} um in 12 breakaway "
             f"shots (it is at {self.bench.position_m * 1e6:.1f} um)"

@@ -284,3 +284,22 @@ def test_a_coil_of_little_friction_is_measured_with_its_steps_again() -> None:
     inductance = profile.measured["coil_inductance_h"]
     assert inductance.value == pytest.approx(stage.coil_inductance_h, rel=0.1), inductance
     assert inductance.uncertainty <= 0.1 * inductance.value
+
+
+def test_a_light_table_on_a_slow_coil_is_centred_by_braked_breakaway_shots() -> None:
+    """Static friction 1.29 times kinetic, a 54 ms coil, 0.75 kg (family 40 seed 1, stage 22):
+    released with its L/R alone, the first shot from 0 um slid to 367 um and the next one back
+    ran into the soft limit, so commissioning stopped in centring. Braked, each shot slides
+    well within the room a breakaway has, and the table reaches the middle."""
+    stage = family_plants(40, seed=1)[0]["stage 22"]
+    assert stage.coil_inductance_h / stage.coil_resistance_ohm > 0.05
+    assert stage.static_friction_n > 1.25 * stage.coulomb_friction_n
+    sim = SimulatedStage(stage, seed=0, initial_position_m=0.0)
+    config = cmd.ServoConfig.for_sensor(stage.sensor_min_m, stage.sensor_max_m)
+    run = Commissioning.lockstep(sim, config)
+    middle = 0.5 * (config.soft_min_m + config.soft_max_m)
+    shots = run.centre(middle)
+    assert abs(run.bench.position_m - middle) <= 60e-6
+    for shot in shots:
+        x = shot["trace"].arrays()[0]
+        assert abs(x[-1] - x[0]) < cm.ROOM_M["breakaway"], (x[0], x[-1])
