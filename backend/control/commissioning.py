@@ -228,16 +228,28 @@ def breakaway(
             break
         reading = yield (v, 0.0)
         trace.add(reading, v)
-    # Released with its L/R alone, a slow coil pushed on past the kinetic friction: on a light
-    # table with static friction 1.29 times kinetic and a 54 ms coil, a shot from 0 um slid to
-    # 367 um, and the next one back ran into the soft limit. The drive limit the other way
-    # until the current is down to a tenth of the breakaway's brakes it (as a slide's).
+    # Released, the table slides on while the coil's current decays with its L/R: those ticks
+    # are the sliding windows the mass and kinetic friction are fitted from (60-65 um at up to
+    # 4.9 mm/s on the reference stage). But a slow coil pushes on past the kinetic friction:
+    # on a light table with static friction 1.29 times kinetic and a 54 ms coil, a shot slid
+    # 352 um (from 0 um, into the soft limit the next shot went to). Faster than
+    # SLIDE_SPEED_M_S, or past SLIDE_DISTANCE_M, it is braked as a slide is: the drive limit
+    # the other way until the current is down to a tenth of the release's.
     released_a = abs(reading.coil_current_a)
-    for _ in range(200):
-        if direction * reading.coil_current_a < 0.1 * released_a:
+    for k in range(1, 1000):
+        xs = trace.position_m
+        if k > 5 and direction * (xs[-1] - xs[-6]) / (5 * dt_s) < MOVING_M_S:
             break
-        reading = yield (-direction * limit, 0.0)
-        trace.add(reading, -direction * limit)
+        fast = direction * (xs[-1] - xs[-3]) > 2 * SLIDE_SPEED_M_S * dt_s  # 12 um: no noise
+        if fast or direction * (reading.position_m - x_broke) > SLIDE_DISTANCE_M:
+            for _ in range(200):
+                if direction * reading.coil_current_a < 0.1 * released_a:
+                    break
+                reading = yield (-direction * limit, 0.0)
+                trace.add(reading, -direction * limit)
+            break
+        reading = yield (0.0, 0.0)
+        trace.add(reading, 0.0)
     yield from _until_still(trace)
     return {"trace": trace, "broke_at": broke_at, "direction": direction, "start_n": start_n}
 
