@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import math
 from collections.abc import Callable
 from typing import Any, Protocol
 
@@ -24,22 +23,16 @@ from backend.control import commissioning as cm
 from backend.control.model import NominalModel
 from backend.control.stage_profile import StageProfile, model_from_profile
 from backend.control.tunings import SWITCHING_TUNINGS
-from backend.hardware.stage import TICK_S, DrivePlan, Stage, StageFault
-from backend.records import MoveStatus
+from backend.hardware.stage import Stage
 from backend.runtime import commands as cmd
 from backend.runtime import tune
-from backend.runtime.servo import Servo
-from backend.runtime.telemetry import TelemetryRing
+from backend.runtime.lockstep import CommissioningStopped, LockstepBench
 
 VALIDATION_WINDOW_S = 1.0  # a validation move not settled within it counts as not settled
 # A new model must beat the one before by this much on the validation's 12 moves: their median
 # varies by 6 ms (one standard deviation, the nominal model on the reference plant) from one set
 # of targets to another, and a model 4.5 ms "better" on 12 moves was 4 ms worse on 50.
 VALIDATION_MARGIN_S = 0.005
-
-
-class CommissioningStopped(cm.CommissioningError):
-    """Stopped (by the operator, a fault, a soft limit) with the drives at zero."""
 
 
 class Bench(Protocol):
@@ -67,124 +60,6 @@ class Bench(Protocol):
         """Moves with the axis's servo on `model`: each one's time to "settled" (twice the
         window for one that did not settle within it)."""
         ...
-
-
-class LockstepBench:
-    """A stage advanced one tick per step, as fast as the machine allows."""
-
-    def __init__(
-        self,
-        stage: Stage,
-        config: cmd.ServoConfig,
-        model: NominalModel,
-        stop: Callable[[], str | None] | None = None,
-    ) -> None:
-        self.stage = stage
-        self.config = config
-        self.model = model
-        self.stop = stop or (lambda: None)
-        self.ticks = 0
-        self._started_m = math.nan
-        self._plan = DrivePlan(stage.horizon_ticks)
-        self._pulse_id = 0
-        n = stage.collect()
-        self.reading = stage.readings[max(n, 1) - 1]
-
-    @property
-    def position_m(self) -> float:
-        return self.reading.position_m
-
-    @property
-    def stage_time_s(self) -> float:
-        return self.ticks * TICK_S
-
-    @property
-    def tick_s(self) -> float:
-        return self.stage.tick_s
-
-    def _step(self, vcm_v: float, pulse_v: float) -> None:
-        plan = self._plan
-        plan.count = 1
-        plan.vcm_v[0] = vcm_v
-        plan.pulse_amplitude_v = pulse_v
-        plan.pulse_width_s = cm.PULSE_WIDTH_S
-        if pulse_v > 0.0:
-            self._pulse_id += 1
-            plan.pulse_id = self._pulse_id
-        self.stage.send(plan)
-        self._advance()
-
-    def _advance(self) -> None:
-        """One tick of the stage, and its newest reading."""
-        self.stage.advance()
-        n = self.stage.collect()
-        if n:
-            self.reading = self.stage.readings[n - 1]
-        self.ticks += 1
-
-    def _check(self, name: str) -> None:
-        r = self.reading
-        why = self.stop()
-        if not why and r.faults:
-            why = f"stage fault: {StageFault(r.faults).describe()}"
-        cfg = self.config
-        if not why:
-            why = cm.beyond(r.position_m, self._started_m, cfg.soft_min_m, cfg.soft_max_m)
-        if why:
-            self.stage.zero_drives()
-            raise CommissioningStopped(f"commissioning stopped in {name}: {why}")
-
-    def run(self, name: str, kind: str, args: tuple[float, ...] = ()) -> dict[str, Any]:
-        cfg = self.config
-        x = self.reading.position_m
-        why = cm.lacks_room(kind, args, x, cfg.soft_min_m, cfg.soft_max_m)
-        if why:
-            raise CommissioningStopped(f"commissioning stopped in {name}: {why}")
-        experiment = cm.experiment(kind, self.model, self.stage.tick_s, args)
-        self._started_m = x
-        try:
-            drive = next(experiment)
-            while True:
-                self._step(*drive)
-                self._check(name)
-                drive = experiment.send(self.reading)
-        except StopIteration as done:
-            result: dict[str, Any] = done.value
-            return result
-        finally:
-            self.stage.zero_drives()
-
-    def note(self, step: str) -> None:
-        pass
-
-    def moves(self, model: NominalModel, targets_m: list[float], window_s: float) -> list[float]:
-        ring = TelemetryRing(1 << 14)
-        events: list[cmd.Event] = []
-        servo = Servo(self.stage, self.config, model, ring, events.append)
-        servo.observe(self.reading)
-        times = []
-        for j, target in enumerate(targets_m):
-            events.clear()
-            servo.command(cmd.Move(f"validate-{j}", target))
-            took = 2.0 * window_s
-            for k in range(round(window_s / TICK_S)):
-                self._servo_tick(servo)
-                ended = [e for e in events if isinstance(e, cmd.MoveEnded)]
-                if ended:
-                    if ended[0].status is MoveStatus.SETTLED:
-                        took = (k + 1) * TICK_S
-                    break
-            times.append(took)
-        self.stage.zero_drives()
-        return times
-
-    def _servo_tick(self, servo: Servo) -> None:
-        servo.tick(self.reading)
-        self._advance()
-        why = self.stop()
-        if why:
-            self.stage.zero_drives()
-            raise CommissioningStopped(f"commissioning stopped in validation: {why}")
 
 
 class Commissioning:

@@ -24,6 +24,7 @@ from backend.control.model import NominalModel
 from backend.control.tunings import SWITCHING_TUNINGS
 from backend.hardware.sim_stage import Plant, SimulatedStage
 from backend.runtime import commands as cmd
+from backend.runtime.lockstep import LockstepBench
 
 # Scaled in this order, by these factors, in two rounds (coarse, then fine).
 PARAMETERS = (
@@ -81,8 +82,6 @@ def score(
 ) -> tuple[int, float]:
     """(moves settled within WINDOW_S, median time to settled) over `count` seeded random moves
     from the middle of the range, in lockstep, with this controller."""
-    from backend.runtime.commission import LockstepBench  # the bench's own module imports this
-
     stage = SimulatedStage(plant, seed=seed, initial_position_m=240e-6)
     config = cmd.ServoConfig.for_sensor(
         plant.sensor_min_m, plant.sensor_max_m, controller=controller
