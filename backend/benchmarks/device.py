@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
-from backend.hardware.device import DeviceStage, transport_for
+from backend.hardware.device import DeviceStage
 from backend.hardware.stage import TICK_S, DrivePlan
+from backend.hardware.transport import transport_for
 from backend.runtime.axis import Axis
 from backend.runtime.commands import ServoConfig
 from backend.runtime.worker import StageSpec

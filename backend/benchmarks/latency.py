@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 
 from backend.hardware import rtsched
-from backend.hardware.device import SERIAL_HORIZON_TICKS
 from backend.hardware.stage import MAX_HORIZON_TICKS, TICK_S
+from backend.hardware.transport import SERIAL_HORIZON_TICKS
 
 HORIZON_MARGIN = 2.0  # the horizon covers twice the worst lateness seen
 MIN_HORIZON_MS = 20

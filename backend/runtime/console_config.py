@@ -29,8 +29,8 @@ from typing import Any
 from backend.control.model import NominalModel
 from backend.control.stage_profile import ProfileError, load_profile, model_from_profile
 from backend.control.tunings import CONTROLLER_NAMES
-from backend.hardware.device import transport_for
 from backend.hardware.sim_stage import PlantError, load_plant
+from backend.hardware.transport import transport_for
 from backend.runtime.commands import HORIZON_MS, SETTING_LIMITS, ServoConfig
 from backend.runtime.worker import StageSpec
 

@@ -146,7 +146,8 @@ def build_stage(spec: StageSpec, host_realtime: bool = True) -> Stage:
             initial_position_m=spec.initial_position_m,
             start_time_s=spec.start_time_s,
         )
-    from backend.hardware.device import DeviceStage, transport_for
+    from backend.hardware.device import DeviceStage
+    from backend.hardware.transport import transport_for
 
     return DeviceStage(
         transport_for(spec.url), horizon_ticks=spec.horizon_ticks, host_realtime=host_realtime

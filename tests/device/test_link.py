@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 
 from backend.hardware import protocol as pr
-from backend.hardware.device import (
+from backend.hardware.device import DeviceStage
+from backend.hardware.emulator import Board
+from backend.hardware.stage import DrivePlan, StageFault
+from backend.hardware.transport import (
     TCP_HORIZON_TICKS,
     TCP_HORIZON_TICKS_UNPRIORITISED,
     DeviceError,
-    DeviceStage,
     transport_for,
 )
-from backend.hardware.emulator import Board
-from backend.hardware.stage import DrivePlan, StageFault
 from sim import StageParams
 from tests.device.conftest import Console, Emulator, drive
 

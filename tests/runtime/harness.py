@@ -13,10 +13,11 @@ from collections.abc import Callable
 
 from backend.control.model import NominalModel
 from backend.hardware import protocol as pr
-from backend.hardware.device import DeviceStage, Transport
+from backend.hardware.device import DeviceStage
 from backend.hardware.emulator import Board
 from backend.hardware.sim_stage import SimulatedStage
 from backend.hardware.stage import Stage
+from backend.hardware.transport import Transport
 from backend.runtime import commands as cmd
 from backend.runtime.servo import Servo
 from backend.runtime.telemetry import TelemetryRing
