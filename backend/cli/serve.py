@@ -203,13 +203,13 @@ def emulator(args: argparse.Namespace) -> int:
     from backend.hardware import rtsched
 
     rtsched.one_blas_thread()  # before numpy loads: the board keeps a clock at SCHED_FIFO
-    from backend.hardware import emulator
+    from backend.hardware import board, emulator
 
     params = load_plant(args.plant)
     in_range("--port", args.port, 0, 65535)
     in_range("--watchdog-ms", args.watchdog_ms, 10, 60_000)
     try:
-        faults = [emulator.parse_fault(f) for f in args.fault]
+        faults = [board.parse_fault(f) for f in args.fault]
     except ValueError as exc:
         raise UsageError(f"--fault {exc}") from None
     try:

@@ -13,8 +13,8 @@ from collections.abc import Callable
 
 from backend.control.model import NominalModel
 from backend.hardware import protocol as pr
+from backend.hardware.board import Board
 from backend.hardware.device import DeviceStage
-from backend.hardware.emulator import Board
 from backend.hardware.sim_stage import SimulatedStage
 from backend.hardware.stage import Stage
 from backend.hardware.transport import Transport
