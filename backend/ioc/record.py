@@ -365,6 +365,10 @@ class AxisRecord(PVGroup):
         if starting:
             self.pending = True  # ours from now (the poll does not take it for another's)
             self.outcome, self.outcome_severity = None, AlarmSeverity.NO_ALARM
+            # The follower of the motion before may still be asleep between its polls: woken
+            # with pending set again, it would read the last motion's move and end this one
+            # with that one's outcome. It waits for this move's id instead.
+            self.move_id = None
             self.done.clear()
         try:  # the move first: the record's fields follow once the console has it
             accepted = await self.client.move(target_um=dial, wait=False)

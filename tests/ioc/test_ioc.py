@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import time
 from collections.abc import Iterator
@@ -264,29 +265,45 @@ def test_a_target_outside_the_limits_raises_the_clients_limit_error_and_nothing_
 def test_stop_mid_move_stops_it_and_the_client_reports_it(
     ophyd_motors: dict[str, Any], console: Console, api: httpx.Client
 ) -> None:
+    """A STOP while the table is on its way: the move ends stopped short of its target, the
+    put fails with an alarm, and DMOV toggles once. (A move is 0.2 s, and caproto's own write
+    searches for the PV first: with two CPU hogs beside the suite one STOP came after the move
+    had settled, and the put succeeded. Such a trial, the console's record saying "settled",
+    is made again, never judged.)"""
     from caproto.sync.client import write
 
     m = ophyd_motors["x"]
-    _at_rest(api)
-    target = 470.0 if _position(api) < 240.0 else 10.0
-    dmov = _Monitor(f"{PREFIX}x.DMOV")
-    moves_seen = sum(1 for e in console.audit() if e["command"] == "move")
-    status = m.set(target)
-    deadline = time.monotonic() + 5.0
-    # The console took the move (its audit says so), and the table is on its way: the whole
-    # move, rough and precision, not only its first tenth of a second in rough.
-    while sum(1 for e in console.audit() if e["command"] == "move") == moves_seen:
-        assert time.monotonic() < deadline, "the console never got the move"
-        time.sleep(0.002)
-    while api.get("/axes/x/state").json()["mode"] not in ("rough", "precision"):
-        assert time.monotonic() < deadline, "the move did not start"
-        time.sleep(0.002)
-    write(f"{PREFIX}x.STOP", 1, notify=True, repeater=False)
-    with pytest.raises(Exception, match=r"(?i)fail|alarm"):
-        status.wait(10)
+    for _ in range(5):
+        _at_rest(api)
+        target = 470.0 if _position(api) < 240.0 else 10.0
+        dmov = _Monitor(f"{PREFIX}x.DMOV")
+        moves_seen = sum(1 for e in console.audit() if e["command"] == "move")
+        status = m.set(target)
+        deadline = time.monotonic() + 5.0
+        # The console took the move (its audit says so), and the table is on its way: the
+        # whole move, rough and precision, not only its first tenth of a second in rough.
+        while sum(1 for e in console.audit() if e["command"] == "move") == moves_seen:
+            assert time.monotonic() < deadline, "the console never got the move"
+            time.sleep(0.002)
+        while api.get("/axes/x/state").json()["mode"] not in ("rough", "precision"):
+            assert time.monotonic() < deadline, "the move did not start"
+            time.sleep(0.002)
+        write(f"{PREFIX}x.STOP", 1, notify=True, repeater=False)
+        failure = None
+        try:
+            status.wait(10)
+        except Exception as exc:  # what a plan sees: the move failed, with the alarm
+            failure = exc
+        _move_count(api)  # the index has caught up
+        last = _moves(api)[-1]
+        if failure is None and last["status"] == "settled":
+            dmov.close()
+            continue  # the STOP came after the move had ended: no trial
+        break
+    else:
+        raise AssertionError("in 5 trials the STOP never reached the console mid-move")
+    assert failure is not None and re.search(r"(?i)fail|alarm", str(failure)), failure
     assert not status.success
-    _move_count(api)  # the index has caught up
-    last = _moves(api)[-1]
     assert last["status"] == "stopped", last
     assert abs(_position(api) - target) > 1.0, "it ran on to its target"
     assert m.user_readback.alarm_severity > 0  # the stop shows on .RBV
