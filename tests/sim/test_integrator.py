@@ -22,7 +22,11 @@ X_TABLE = 2
 
 
 def radau(params: StageParams, commands: list[Command], ticks: int) -> np.ndarray:
-    state, _, _ = run_reference(params, commands, ticks, "Radau", 1e-10, 1e-14)
+    """The reference: Radau at rtol 1e-9. Against rtol 1e-10 (the benchmark's) its table
+    position differs by 2e-15 m on the 100 V pulse and 1.8e-13 m at the end of the 440 um
+    stick-slip move, thousands of times under the 1 nm judged, at a quarter of the cost on the
+    move (12.6 s, not 55 s, on this 2-core machine)."""
+    state, _, _ = run_reference(params, commands, ticks, "Radau", 1e-9, 1e-13)
     return state
 
 
