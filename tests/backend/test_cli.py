@@ -195,7 +195,9 @@ def test_bench_jog_shows_slow_jogs_straight_and_stops_where_they_were() -> None:
 
 
 def test_bench_commission_prints_both_models_on_the_plants_asked_for() -> None:
-    names = ["reference", "friction x2", "weak motor (3.0 N/A, 5.5 ohm)"]
+    # Two of the nine: the reference, and one the nominal model drives badly (each plant's
+    # commissioning and tuning is about 14 s of this test's CPU).
+    names = ["reference", "weak motor (3.0 N/A, 5.5 ohm)"]
     asked = [a for name in names for a in ("--plant", name)]
     done = run("bench", "commission", "--count", "5", *asked, "--json", timeout_s=300)
     assert done.returncode == 0, done.stderr
