@@ -20,6 +20,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from backend.control import commissioning as cm
+from backend.control import fits
 from backend.control.model import NominalModel
 from backend.control.stage_profile import StageProfile, model_from_profile
 from backend.control.tunings import SWITCHING_TUNINGS
@@ -128,14 +129,14 @@ class Commissioning:
         out: dict[str, cm.Measured] = {}
 
         def report(step: str, values: dict[str, cm.Measured]) -> None:
-            cm.check_fits(values)
+            fits.check_fits(values)
             out.update(values)
             if self.progress:
                 self.progress(step, values)
 
         slides = self.centre(middle)
         rest = self.bench.run("rest", "rest")
-        report("rest", cm.fit_rest(rest["trace"]))
+        report("rest", fits.fit_rest(rest["trace"]))
         offset = out["current_offset_a"].value
         kv_m = self.vcm.get("force_constant_n_per_a")
         kv = kv_m.value if kv_m is not None else m.force_constant_n_per_a
@@ -159,7 +160,7 @@ class Commissioning:
         report(*self._sliding(traces, offset, kv, damping, r_ohm, static_n, middle))
         static: dict[str, list[cm.Measured]] = {}
         for s in shots:
-            for key, value in cm.fit_breakaway(s, offset, kv).items():
+            for key, value in fits.fit_breakaway(s, offset, kv).items():
                 static.setdefault(key, []).append(value)
         report("breakaway", {k: _mean(v) for k, v in static.items()})
         self.centre(middle)
@@ -181,8 +182,8 @@ class Commissioning:
         for series in range(1, cm.COIL_SERIES + 1):
             step = "coil" if series == 1 else f"coil, steps {series}"
             traces.append(self.bench.run(step, "coil", (volts,))["trace"])
-            fit = cm.fit_coil(cm.Trace.joined(traces), offset_a, dt)
-            problem = cm.fit_problem(fit)
+            fit = fits.fit_coil(cm.Trace.joined(traces), offset_a, dt)
+            problem = fits.fit_problem(fit)
             if problem is None:
                 return step, fit
             if self.progress and series < cm.COIL_SERIES:
@@ -211,8 +212,8 @@ class Commissioning:
         for pair in range(cm.SLIDE_PAIRS + 1):
             step = "sliding" if pair == 0 else f"sliding, slides {pair}"
             try:
-                fit = cm.fit_sliding(traces, offset_a, kv, damping, dt)
-                problem = cm.fit_problem(fit) or ""
+                fit = fits.fit_sliding(traces, offset_a, kv, damping, dt)
+                problem = fits.fit_problem(fit) or ""
             except cm.CommissioningError as exc:
                 problem = str(exc)
             if not problem:
@@ -268,11 +269,11 @@ class Commissioning:
             for amplitude, seen in result["steps"].items():
                 steps.setdefault(amplitude, []).extend(seen)
             try:
-                fit = cm.fit_pulses({"steps": steps, "direction": direction}, resolution_m)
+                fit = fits.fit_pulses({"steps": steps, "direction": direction}, resolution_m)
             except cm.CommissioningError as exc:
                 problem = str(exc)
                 continue
-            found = cm.fit_problem(fit)
+            found = fits.fit_problem(fit)
             if found is None:
                 return step, fit
             problem = found

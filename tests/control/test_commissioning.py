@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from backend.control import commissioning as cm
+from backend.control import fits
 from backend.control.model import NominalModel
 from backend.control.stage_profile import ProfileError, load_profile, model_from_profile
 from backend.hardware.sim_stage import Plant, SimulatedStage
@@ -200,7 +201,7 @@ def test_a_short_soft_stack_is_commissioned_with_more_pulse_series_each_shown() 
     for name in ("forward", "backward"):
         gain = profile.measured[f"pzt_step_gain_{name}_m"]
         if gain.source == "measured":
-            assert gain.uncertainty <= cm.MAX_RELATIVE_UNCERTAINTY[gain_key(name)] * gain.value
+            assert gain.uncertainty <= fits.MAX_RELATIVE_UNCERTAINTY[gain_key(name)] * gain.value
         else:
             assert gain.source == "nominal" and "pulse series" in gain.reason, gain
     # The file keeps each value's source, and the controller built on it drives the stage.

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from backend.control import commissioning as cm
+from backend.control import fits
 from backend.control.model import NominalModel
 from backend.records import Mode
 from backend.runtime import commands as cmd
@@ -441,7 +441,7 @@ def test_on_a_board_a_late_host_and_a_console_restarted_still_fire_and_measure_e
     assert run.board.pulses_fired - fired == 15
     assert all(s > 300e-9 for s in steps[80.0] + steps[120.0]), steps
     coil = _run_experiment(run, "coil", (0.5,))
-    fit = cm.fit_coil(coil["trace"], 0.0, 1e-3)
+    fit = fits.fit_coil(coil["trace"], 0.0, 1e-3)
     assert fit["coil_resistance_ohm"].value == pytest.approx(3.657, rel=0.05), fit
     assert fit["coil_inductance_h"].value == pytest.approx(0.094, rel=0.08), fit
 
@@ -462,7 +462,7 @@ def test_on_a_board_a_host_late_at_random_still_fits_the_coil_from_what_the_ampl
     run = BoardRun(start_m=200e-6, seed=3, late=lambda tick: tick in late_ticks)
     run.ticks(300)
     coil = _run_experiment(run, "coil", (0.5,))
-    fit = cm.fit_coil(coil["trace"], 0.0, 1e-3)
+    fit = fits.fit_coil(coil["trace"], 0.0, 1e-3)
     assert fit["coil_resistance_ohm"].value == pytest.approx(3.657, rel=0.05), fit
     assert fit["coil_inductance_h"].value == pytest.approx(0.094, rel=0.08), fit
     assert fit["coil_resistance_ohm"].uncertainty <= 0.1 * fit["coil_resistance_ohm"].value, fit
@@ -493,7 +493,7 @@ def test_on_a_board_a_busy_host_still_fits_the_coil_it_drives(
     )
     run.ticks(300)
     coil = _run_experiment(run, "coil", (0.5,))
-    fit = cm.fit_coil(coil["trace"], 0.0, 1e-3)
+    fit = fits.fit_coil(coil["trace"], 0.0, 1e-3)
     assert fit["coil_resistance_ohm"].value == pytest.approx(3.657, rel=0.03), fit
     assert fit["coil_inductance_h"].value == pytest.approx(0.094, rel=0.06), fit
 
@@ -506,14 +506,14 @@ def test_on_a_board_a_host_late_for_tens_of_ticks_measures_each_pulse_under_its_
     again."""
     on_time = BoardRun(start_m=200e-6, seed=3)
     on_time.ticks(300)
-    fit_on_time = cm.fit_pulses(_run_experiment(on_time, "pulses", (1.5, -1.0)), 10e-9)
+    fit_on_time = fits.fit_pulses(_run_experiment(on_time, "pulses", (1.5, -1.0)), 10e-9)
     starts = range(380, 4000, 230)
     late_ticks = {t + d for t in starts for d in range(40)}
     run = BoardRun(start_m=200e-6, seed=3, late=lambda tick: tick in late_ticks, horizon_ticks=100)
     run.ticks(300)
     fired = run.board.pulses_fired
-    fit = cm.fit_pulses(_run_experiment(run, "pulses", (1.5, -1.0)), 10e-9)
+    fit = fits.fit_pulses(_run_experiment(run, "pulses", (1.5, -1.0)), 10e-9)
     assert run.board.pulses_fired - fired >= 15
     gain, expected = fit["pzt_step_gain_backward_m"], fit_on_time["pzt_step_gain_backward_m"]
     assert gain.value == pytest.approx(expected.value, rel=0.15), (fit, fit_on_time)
-    cm.check_fits(fit)
+    fits.check_fits(fit)
