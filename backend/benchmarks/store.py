@@ -26,7 +26,7 @@ import numpy as np
 
 from backend.runtime import runfiles
 from backend.runtime.recorder import PERIOD_S, Recorder, Retention
-from backend.runtime.store import MAX_PAGE, MoveQuery, RunQuery
+from backend.runtime.store.queries import MAX_PAGE, MoveQuery, RunQuery
 from backend.scenario.runner import random_targets, run_moves, warm_up
 
 MOVE_WINDOW_S = 1.5

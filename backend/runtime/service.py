@@ -29,7 +29,8 @@ from backend.runtime.live_commission import CommissionJob
 from backend.runtime.loopproc import LoopStartError
 from backend.runtime.recorder import Recorder, Retention
 from backend.runtime.servo import um
-from backend.runtime.store import AuditQuery, MoveQuery, RunQuery, StoreSpec
+from backend.runtime.store import StoreSpec
+from backend.runtime.store.queries import AuditQuery, MoveQuery, RunQuery
 from backend.runtime.worker import Ready
 
 # A coordinated move starts this long after it is accepted, at the same tick on every axis:

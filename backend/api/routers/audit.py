@@ -9,7 +9,7 @@ from fastapi import APIRouter, Query
 from backend.api.deps import ReadDep, ServiceDep
 from backend.api.errors import responses
 from backend.api.schemas import AuditEntry
-from backend.runtime.store import MAX_PAGE, AuditQuery
+from backend.runtime.store.queries import MAX_PAGE, AuditQuery
 
 router = APIRouter(tags=["audit"])
 

@@ -11,7 +11,7 @@ from backend.api.deps import AxisDep, ReadDep, ServiceDep
 from backend.api.errors import responses
 from backend.api.schemas import PastMove, RunInfo
 from backend.runtime import runfiles
-from backend.runtime.store import MAX_PAGE, MoveQuery, RunQuery
+from backend.runtime.store.queries import MAX_PAGE, MoveQuery, RunQuery
 
 router = APIRouter(tags=["runs"])
 files = APIRouter(tags=["runs"])  # a run's data, by its id (of whichever axis)

@@ -6,10 +6,10 @@ without reading the telemetry. By default an SQLite database, one file in the da
 and axis, each console reading its own.
 
 - SQLite in WAL mode: readers (the API) never wait for the recorder's writes, nor it for them.
-- The schema is versioned: MIGRATIONS[i] (SQLite, `PRAGMA user_version`) or PG_MIGRATIONS[i]
-  (PostgreSQL, the table piezo_schema) takes version i to i + 1, run in order at open, each in
-  one transaction, so an index of an older version is brought up to date and one of a newer
-  version is refused, saying so.
+- The schema is versioned (store/schema.py): MIGRATIONS[i] (SQLite, `PRAGMA user_version`) or
+  PG_MIGRATIONS[i] (PostgreSQL, the table piezo_schema) takes version i to i + 1, run in order
+  at open, each in one transaction, so an index of an older version is brought up to date and
+  one of a newer version is refused, saying so.
 - Only the recorder's thread writes, and API requests read, each through its own connection;
   the control loop never touches it.
 - At open, runs still marked "recording" (a server killed mid-run) are closed as
@@ -35,178 +35,22 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
-FILENAME = "console.sqlite3"
-MIGRATIONS = (
-    """
-    CREATE TABLE runs (
-        run_id TEXT PRIMARY KEY,
-        axis TEXT NOT NULL,
-        status TEXT NOT NULL CHECK (status IN ('recording', 'complete', 'interrupted')),
-        started_wall REAL NOT NULL,
-        ended_wall REAL,
-        started_stage_s REAL,
-        first_seq INTEGER,
-        samples INTEGER NOT NULL DEFAULT 0
-    );
-    CREATE INDEX runs_started ON runs (started_wall);
-    CREATE TABLE moves (
-        move_id TEXT NOT NULL,
-        axis TEXT NOT NULL,
-        received_wall REAL NOT NULL,
-        status TEXT NOT NULL,
-        target_um REAL NOT NULL,
-        start_um REAL,
-        client TEXT,
-        reason TEXT,
-        settle_s REAL,
-        final_error_nm REAL,
-        metrics TEXT,
-        PRIMARY KEY (axis, move_id, received_wall)
-    );
-    CREATE INDEX moves_received ON moves (received_wall);
-    CREATE INDEX moves_target ON moves (target_um);
-    CREATE INDEX moves_settle ON moves (settle_s);
-    """,
-    # 2: the audit log indexed, the telemetry's size per run, and what retention dropped.
-    """
-    ALTER TABLE runs ADD COLUMN bytes INTEGER NOT NULL DEFAULT 0;
-    ALTER TABLE runs ADD COLUMN dropped_wall REAL;
-    ALTER TABLE runs ADD COLUMN console TEXT NOT NULL DEFAULT '';
-    ALTER TABLE moves ADD COLUMN console TEXT NOT NULL DEFAULT '';
-    ALTER TABLE moves ADD COLUMN run_id TEXT;
-    CREATE INDEX moves_run ON moves (run_id);
-    CREATE TABLE audit (
-        id INTEGER PRIMARY KEY,
-        console TEXT NOT NULL,
-        time REAL NOT NULL,
-        client TEXT NOT NULL,
-        command TEXT NOT NULL,
-        result TEXT NOT NULL,
-        details TEXT
-    );
-    CREATE INDEX audit_time ON audit (time);
-    CREATE TABLE imported (
-        console TEXT NOT NULL,
-        source TEXT NOT NULL,
-        byte_offset INTEGER NOT NULL,
-        PRIMARY KEY (console, source)
-    );
-    DROP INDEX moves_received;
-    CREATE INDEX moves_order ON moves (received_wall, move_id);
-    DROP INDEX runs_started;
-    CREATE INDEX runs_order ON runs (started_wall, run_id);
-    """,
+from backend.runtime.store.queries import MAX_PAGE, AuditQuery, MoveQuery, RunQuery
+from backend.runtime.store.schema import (
+    AUDIT_FIELDS,
+    FILENAME,
+    MIGRATIONS,
+    PG_LOCK,
+    PG_MIGRATIONS,
+    PG_VERSION,
+    VERSION,
 )
-AUDIT_FIELDS = ("time", "client", "command", "result")
-VERSION = len(MIGRATIONS)
-# The same index in PostgreSQL, for many consoles: every row names its console.
-PG_MIGRATIONS = (
-    """
-    CREATE TABLE runs (
-        console TEXT NOT NULL,
-        run_id TEXT NOT NULL,
-        axis TEXT NOT NULL,
-        status TEXT NOT NULL CHECK (status IN ('recording', 'complete', 'interrupted')),
-        started_wall DOUBLE PRECISION NOT NULL,
-        ended_wall DOUBLE PRECISION,
-        started_stage_s DOUBLE PRECISION,
-        first_seq BIGINT,
-        samples BIGINT NOT NULL DEFAULT 0,
-        bytes BIGINT NOT NULL DEFAULT 0,
-        dropped_wall DOUBLE PRECISION,
-        PRIMARY KEY (console, run_id)
-    );
-    CREATE INDEX runs_order ON runs (console, started_wall, run_id);
-    CREATE TABLE moves (
-        console TEXT NOT NULL,
-        move_id TEXT NOT NULL,
-        axis TEXT NOT NULL,
-        received_wall DOUBLE PRECISION NOT NULL,
-        status TEXT NOT NULL,
-        target_um DOUBLE PRECISION NOT NULL,
-        start_um DOUBLE PRECISION,
-        client TEXT,
-        reason TEXT,
-        settle_s DOUBLE PRECISION,
-        final_error_nm DOUBLE PRECISION,
-        metrics TEXT,
-        run_id TEXT,
-        PRIMARY KEY (console, axis, move_id, received_wall)
-    );
-    CREATE INDEX moves_run ON moves (console, run_id);
-    CREATE INDEX moves_order ON moves (console, received_wall, move_id);
-    CREATE INDEX moves_target ON moves (console, target_um);
-    CREATE INDEX moves_settle ON moves (console, settle_s);
-    CREATE TABLE audit (
-        id BIGSERIAL PRIMARY KEY,
-        console TEXT NOT NULL,
-        time DOUBLE PRECISION NOT NULL,
-        client TEXT NOT NULL,
-        command TEXT NOT NULL,
-        result TEXT NOT NULL,
-        details TEXT
-    );
-    CREATE INDEX audit_time ON audit (console, time);
-    CREATE TABLE imported (
-        console TEXT NOT NULL,
-        source TEXT NOT NULL,
-        byte_offset BIGINT NOT NULL,
-        PRIMARY KEY (console, source)
-    );
-    """,
-)
-PG_VERSION = len(PG_MIGRATIONS)
-PG_LOCK = 0x7069657A6F  # the advisory lock consoles take to migrate one at a time
-# The most rows one query returns: a page of 1,000 moves is read in about 25 ms on a 2-core VM,
-# one of 10,000 took 230 ms (decoding rows into Python, not finding them); ask for more pages.
-MAX_PAGE = 1000
+
+__all__ = ["MAX_PAGE", "AuditQuery", "MoveQuery", "RunQuery", "Store", "StoreError", "StoreSpec"]
 
 
 class StoreError(RuntimeError):
     """The database cannot be used (newer than this version, or not a database)."""
-
-
-@dataclass(frozen=True, slots=True)
-class RunQuery:
-    axis: str | None = None
-    status: str | None = None
-    since_wall: float | None = None  # started at or after, s since the epoch
-    until_wall: float | None = None  # started before
-    # Runs with a move that matches all of these (None: not asked for).
-    outcome: str | None = None  # the move's status: settled, stopped, failed, superseded
-    target_min_um: float | None = None
-    target_max_um: float | None = None
-    settle_min_s: float | None = None
-    settle_max_s: float | None = None
-    limit: int = 1000
-    offset: int = 0
-    newest_first: bool = False
-
-
-@dataclass(frozen=True, slots=True)
-class MoveQuery:
-    axis: str | None = None
-    status: str | None = None  # the outcome: settled, stopped, failed, superseded
-    since_wall: float | None = None  # received at or after
-    until_wall: float | None = None
-    target_min_um: float | None = None
-    target_max_um: float | None = None
-    settle_min_s: float | None = None  # settle_s at or above
-    settle_max_s: float | None = None  # settle_s at or below
-    limit: int = 100
-    offset: int = 0
-    newest_first: bool = False
-
-
-@dataclass(frozen=True, slots=True)
-class AuditQuery:
-    client: str | None = None
-    command: str | None = None
-    since_wall: float | None = None
-    until_wall: float | None = None
-    limit: int = 100
-    offset: int = 0
-    newest_first: bool = False
 
 
 def default_console_name() -> str:
