@@ -242,16 +242,30 @@ def breakaway(
             break
         fast = direction * (xs[-1] - xs[-3]) > 2 * SLIDE_SPEED_M_S * dt_s  # 12 um: no noise
         if fast or direction * (reading.position_m - x_broke) > SLIDE_DISTANCE_M:
-            for _ in range(200):
-                if direction * reading.coil_current_a < 0.1 * released_a:
-                    break
-                reading = yield (-direction * limit, 0.0)
-                trace.add(reading, -direction * limit)
+            yield from _brake(trace, reading, direction, limit, 0.1 * released_a)
             break
         reading = yield (0.0, 0.0)
         trace.add(reading, 0.0)
     yield from _until_still(trace)
     return {"trace": trace, "broke_at": broke_at, "direction": direction, "start_n": start_n}
+
+
+def _brake(
+    trace: Trace,
+    reading: Any,
+    direction: float,
+    limit_v: float,
+    below_a: float,
+    offset_a: float = 0.0,
+) -> Generator[Drive, Any, None]:
+    """The drive limit the other way until the coil's current (less the monitor's offset) has
+    fallen under `below_a` (at most 200 ticks): released with its L/R alone, a slow coil keeps
+    pushing the table on."""
+    for _ in range(200):
+        if direction * (reading.coil_current_a - offset_a) < below_a:
+            return
+        reading = yield (-direction * limit_v, 0.0)
+        trace.add(reading, -direction * limit_v)
 
 
 def _until_still(trace: Trace) -> Generator[Drive, Any, None]:
@@ -290,11 +304,7 @@ def slide(
         fast = k > 5 and direction * (xs[-1] - xs[-6]) > 5 * SLIDE_SPEED_M_S * dt_s
         if fast or direction * (reading.position_m - x0) > SLIDE_DISTANCE_M:
             break
-    for _ in range(200):
-        if direction * (reading.coil_current_a - offset_a) < 0.1 * abs(current_a):
-            break
-        reading = yield (-direction * limit, 0.0)
-        trace.add(reading, -direction * limit)
+    yield from _brake(trace, reading, direction, limit, 0.1 * abs(current_a), offset_a)
     yield from _until_still(trace)
     return {"trace": trace, "direction": direction}
 
