@@ -1,26 +1,5 @@
-"""A Python client of the console's API (HTTP and WebSocket), for scripts and automation.
-
-`ConsoleClient` is synchronous, `AsyncConsoleClient` the same for asyncio. Both speak to
-`/api/v1` over httpx and to `/ws/telemetry` over websockets; neither imports the server, so a
-script needs only this module and its three libraries (httpx, websockets, numpy).
-
-Positions are in um, errors in nm, times in s, voltages in V, as in the API. A refused request
-raises a `ConsoleError` subclass whose message is the server's own text:
-
-    with ConsoleClient("http://127.0.0.1:8000") as console:
-        metrics = console.move(target_um=250.0)         # waits until it settles
-        print(metrics["settle_s"], metrics["final_error_nm"])
-
-The control lease: the first command while nobody holds control takes it, and the server answers
-with a lease token that this client keeps and sends with every later command (`X-Lease-Token`);
-a command from anyone else gets `ConflictError` naming the holder, until the lease is released
-(closing the client does), taken over (`acquire(takeover=True)`, audited) or idle for five
-minutes. `client_id` is the name the page and the audit log show, not a credential. Anyone may
-stop and e-stop.
-
-Every call of the API is written once, in `_Calls`, as a generator of the requests and pauses it
-needs; the synchronous and the asyncio client differ only in how they carry those out.
-"""
+"""Every call of the API, written once in `_Calls` as a generator of the requests and pauses it
+needs, for the synchronous and the asyncio client to carry out (backend.client)."""
 
 from __future__ import annotations
 
@@ -32,17 +11,18 @@ import io
 import json
 import threading
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Generator, Iterator
+from collections.abc import Awaitable, Callable, Generator
 from dataclasses import dataclass
-from types import TracebackType
-from typing import Any, Concatenate, Generic, ParamSpec, Self, TypeVar, overload
+from typing import TYPE_CHECKING, Any, Concatenate, Generic, ParamSpec, Self, TypeVar, overload
 
 import httpx
 import numpy as np
-import websockets
-import websockets.sync.client
 
+from backend.client.errors import ConsoleError, MoveFailed, MoveTimeout, raise_for_response
 from backend.records import MoveStatus
+
+if TYPE_CHECKING:
+    from backend.client import AsyncConsoleClient, ConsoleClient
 
 API_PREFIX = "/api/v1"
 DEFAULT_CLIENT_ID = "python-client"
@@ -51,98 +31,6 @@ POLL_S = 0.02
 _RUNNING = frozenset(s for s in MoveStatus if s.running)  # only settled is success, once ended
 INTEGER_COLUMNS = ("seq",)
 TEXT_COLUMNS = ("mode",)
-
-
-# --- errors -----------------------------------------------------------------------------------
-class ConsoleError(Exception):
-    """Anything the console refused or could not do; `status_code` is the HTTP status (None
-    when the server was not reached) and the message is the server's text."""
-
-    def __init__(self, message: str, status_code: int | None = None) -> None:
-        super().__init__(message)
-        self.message = message
-        self.status_code = status_code
-
-
-class ValidationError(ConsoleError):
-    """422: invalid input (NaN, out of the soft limits, wrong type, unknown field). The stage
-    did nothing. `field` names the first offending field, `errors` lists them all."""
-
-    def __init__(self, message: str, field: str | None, errors: list[dict[str, Any]]) -> None:
-        super().__init__(message, 422)
-        self.field = field
-        self.errors = errors
-
-
-class ConflictError(ConsoleError):
-    """409: refused by state (fault, e-stop, another client holds the control lease, limits
-    that exclude where the stage is)."""
-
-
-class AuthError(ConsoleError):
-    """401: missing or wrong bearer token."""
-
-
-class NotFoundError(ConsoleError):
-    """404: no such move or run (or fault injection asked of a real stage)."""
-
-
-class MoveFailed(ConsoleError):  # noqa: N818 - the name the interface gives it
-    """The move ended without settling: stopped, superseded by another command, or failed
-    (fault, e-stop, timeout on the server). `record` is the server's move record."""
-
-    def __init__(self, record: dict[str, Any]) -> None:
-        reason = record.get("reason") or "no reason given"
-        super().__init__(
-            f"move {record.get('move_id')} to {record.get('target_um')} um "
-            f"{record.get('status')}: {reason}"
-        )
-        self.record = record
-        self.move_id: str = str(record.get("move_id"))
-
-
-class MoveTimeout(ConsoleError):  # noqa: N818 - the name the interface gives it
-    """The move had not finished within the client's timeout_s. The stage may still be moving:
-    call stop() if that matters. `record` is the last move record seen."""
-
-    def __init__(self, record: dict[str, Any], timeout_s: float) -> None:
-        super().__init__(
-            f"move {record.get('move_id')} to {record.get('target_um')} um not finished "
-            f"within {timeout_s:g} s (status {record.get('status')})"
-        )
-        self.record = record
-        self.move_id: str = str(record.get("move_id"))
-
-
-def _field_of(loc: list[Any]) -> str | None:
-    names = [str(part) for part in loc if isinstance(part, str) and part != "body"]
-    return names[-1] if names else None
-
-
-def raise_for_response(response: httpx.Response) -> None:
-    """Raise the ConsoleError subclass for a failed response, with the server's message."""
-    if response.is_success:
-        return
-    code = response.status_code
-    try:
-        detail: Any = response.json().get("detail", response.text)
-    except (ValueError, AttributeError):
-        detail = response.text
-    if code == 422 and isinstance(detail, list):
-        errors = [e for e in detail if isinstance(e, dict)]
-        parts = []
-        for e in errors:
-            field = _field_of(list(e.get("loc", [])))
-            msg = str(e.get("msg", ""))
-            # The service's own messages already start with the field's name.
-            parts.append(msg if field is None or msg.startswith(f"{field}:") else f"{field}: {msg}")
-        first = _field_of(list(errors[0].get("loc", []))) if errors else None
-        raise ValidationError("; ".join(parts) or response.text, first, errors)
-    message = detail if isinstance(detail, str) else json.dumps(detail)
-    if code == 422:
-        raise ValidationError(message, None, [])
-    kinds: dict[int, type[ConsoleError]] = {401: AuthError, 404: NotFoundError, 409: ConflictError}
-    raise kinds.get(code, ConsoleError)(message, code)
 
 
 # --- what a call needs: requests and pauses ---------------------------------------------------
@@ -600,159 +488,3 @@ class _Calls:
         """A recorded run's 1 kHz telemetry as numpy arrays, one per CSV column."""
         text = yield _Request("GET", f"/runs/{run_id}/telemetry.csv", text=True)
         return parse_telemetry_csv(text)
-
-
-# --- the synchronous client -------------------------------------------------------------------
-class ConsoleClient(_Calls):
-    """A synchronous client of one console.
-
-    base_url: the console's address, e.g. "http://127.0.0.1:8000" (with or without /api/v1).
-    token: the bearer token, if the server was started with one.
-    client_id: the name the page and the audit log show for this client.
-    timeout_s: the HTTP timeout of each request, s.
-    release_on_close: close() (and leaving a `with` block) gives back the control lease if
-        this client holds it, so that the next script or the page can take control.
-    """
-
-    _http: httpx.Client
-    _http_class = httpx.Client
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
-
-    def close(self) -> None:
-        """Give back the control lease if this client holds it, and close the connection
-        (an axis view closes nothing: its client does)."""
-        if self._view:
-            return
-        if self.release_on_close:
-            self._carry_out(self._give_back())
-        self._http.close()
-
-    def _carry_out(self, steps: Steps[T]) -> T:
-        answer: Any = None
-        failure: ConsoleError | None = None
-        while True:
-            try:
-                step = steps.send(answer) if failure is None else steps.throw(failure)
-            except StopIteration as done:
-                return done.value
-            answer = failure = None
-            if isinstance(step, _Pause):
-                time.sleep(step.seconds)
-                continue
-            try:
-                answer = self._send(step)
-            except httpx.TransportError as exc:
-                failure = self._session.unreachable(exc)
-            except ConsoleError as exc:
-                failure = exc
-
-    def _send(self, step: _Request) -> Any:
-        session = self._session
-        if session.gated(step):
-            with session.sync_gate:
-                response = self._http.request(step.method, step.path, **session.request_args(step))
-                return session.answer(step, response)
-        response = self._http.request(step.method, step.path, **session.request_args(step))
-        return session.answer(step, response)
-
-    def telemetry(
-        self, open_timeout_s: float = 10.0, axes: list[str] | None = None
-    ) -> Iterator[dict[str, Any]]:
-        """Live samples from /ws/telemetry, one dict each (axis, seq, t_s, position_um,
-        target_um, vcm_voltage_v, pzt_voltage_v, coil_current_a, mode, ...), about 1000 a
-        second per axis (the axes given; an axis view: its own; else every axis), until
-        you stop iterating. Each message is acknowledged once you have taken its samples: read
-        slower than they come and you get the newest samples, never stale ones (seq jumps
-        where some were left out). The socket closes when the loop ends or the iterator is
-        closed."""
-        url = self._session.ws_url(_telemetry_path(axes or self._own_axes()))
-        with websockets.sync.client.connect(
-            url, open_timeout=open_timeout_s, additional_headers=self._session.ws_headers()
-        ) as ws:
-            for message in ws:
-                samples, ack = _samples(message)
-                yield from samples
-                if ack is not None:
-                    ws.send(ack)
-
-
-# --- the asyncio client -----------------------------------------------------------------------
-class AsyncConsoleClient(_Calls):
-    """The asyncio twin of ConsoleClient: the same calls, awaited."""
-
-    _http: httpx.AsyncClient
-    _http_class = httpx.AsyncClient
-
-    async def __aenter__(self) -> Self:
-        return self
-
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        await self.aclose()
-
-    async def aclose(self) -> None:
-        """Give back the control lease if this client holds it, and close the connection
-        (an axis view closes nothing: its client does)."""
-        if self._view:
-            return
-        if self.release_on_close:
-            await self._carry_out(self._give_back())
-        await self._http.aclose()
-
-    async def _carry_out(self, steps: Steps[T]) -> T:
-        answer: Any = None
-        failure: ConsoleError | None = None
-        while True:
-            try:
-                step = steps.send(answer) if failure is None else steps.throw(failure)
-            except StopIteration as done:
-                return done.value
-            answer = failure = None
-            if isinstance(step, _Pause):
-                await asyncio.sleep(step.seconds)
-                continue
-            try:
-                answer = await self._send(step)
-            except httpx.TransportError as exc:
-                failure = self._session.unreachable(exc)
-            except ConsoleError as exc:
-                failure = exc
-
-    async def _send(self, step: _Request) -> Any:
-        session = self._session
-        http = self._http
-        if session.gated(step):
-            async with session.async_gate:
-                response = await http.request(step.method, step.path, **session.request_args(step))
-                return session.answer(step, response)
-        response = await http.request(step.method, step.path, **session.request_args(step))
-        return session.answer(step, response)
-
-    async def telemetry(
-        self, open_timeout_s: float = 10.0, axes: list[str] | None = None
-    ) -> AsyncIterator[dict[str, Any]]:
-        """Live samples from /ws/telemetry (see ConsoleClient.telemetry)."""
-        url = self._session.ws_url(_telemetry_path(axes or self._own_axes()))
-        async with websockets.connect(
-            url, open_timeout=open_timeout_s, additional_headers=self._session.ws_headers()
-        ) as ws:
-            async for message in ws:
-                samples, ack = _samples(message)
-                for sample in samples:
-                    yield sample
-                if ack is not None:
-                    await ws.send(ack)
