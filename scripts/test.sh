@@ -33,24 +33,11 @@ if [ $# -gt 0 ]; then
     .venv/bin/python -m pytest "${parallel[@]}" "$@"
     status=$?
 else
-    # The compose demo's images build beside the parallel tests (downloads and disk, mostly),
-    # so that its test at the end takes its build from the cache; the solo tests wait for it.
-    prebuild=
-    mkdir -p artifacts
-    if [ "${PIEZO_SKIP_DOCKER:-}" != "1" ] && command -v docker-compose >/dev/null 2>&1; then
-        bash docker/prebuild.sh >artifacts/docker-prebuild.log 2>&1 &
-        prebuild=$!
-    fi
     echo "== pytest, all but the solo and compose tests ($workers worker(s))"
     phase=$SECONDS
     .venv/bin/python -m pytest "${parallel[@]}" -m "not docker and not solo"
     status=$?
     echo "== took $((SECONDS - phase)) s"; phase=$SECONDS
-    if [ -n "$prebuild" ]; then
-        wait "$prebuild" || true
-        echo "== the compose demo's images, built beside them: $(tail -n 1 artifacts/docker-prebuild.log)"
-        phase=$SECONDS
-    fi
     # Tests that judge the host by its lateness (a board on its own clock): beside the
     # parallel suite's consoles and browsers (more than two CPU hogs' worth) the lateness
     # would be the other workers'.
@@ -65,10 +52,6 @@ else
     .venv/bin/python -m pytest -m docker -p no:cacheprovider
     docker_status=$?
     echo "== took $((SECONDS - phase)) s"
-    # The private engine the images were built on, if the build started it, goes too.
-    if [ -n "$prebuild" ] && grep -q "^prebuild: engine started" artifacts/docker-prebuild.log; then
-        bash docker/engine.sh stop
-    fi
     for s in $solo_status $docker_status; do
         [ "$status" -eq 0 ] && status=$s
     done
