@@ -115,6 +115,7 @@ class AxisRecord(PVGroup):
         self.generation = 0  # moves started; a new one supersedes the one under way
         self.pending = False  # a move of ours under way (its puts wait for its end)
         self.move_id: str | None = None
+        self.config_at = 0.0  # when a limit of ours was last written (monotonic)
         self.done = asyncio.Event()
         self.done.set()
         self.ended_at = -math.inf  # monotonic: when a move of ours last ended
@@ -191,8 +192,12 @@ class AxisRecord(PVGroup):
             await self.post_position(force=True)
         await self.apply_state(state)
 
-    async def apply_config(self, config: dict[str, Any]) -> None:
-        """The console's soft limits and tolerance, in the record's fields."""
+    async def apply_config(self, config: dict[str, Any], asked_at: float | None = None) -> None:
+        """The console's soft limits and tolerance, in the record's fields. `asked_at`
+        (monotonic): when the poll was sent; one sent before a limit of ours was written would
+        put the old limit back (seen once: .DHLM read 485 right after .HLM 400)."""
+        if asked_at is not None and asked_at < self.config_at:
+            return
         f = self.f
         lo, hi = float(config["soft_min_um"]), float(config["soft_max_um"])
         rdbd = float(config["tolerance_nm"]) / 1000.0
@@ -591,6 +596,7 @@ async def _limits(fields: Any, **dial: float) -> None:
         config = await axis.client.set_config(**dial)
     except ConsoleError as exc:
         raise MoveRefused(f"the console refused the limits: {exc}") from exc
+    axis.config_at = time.monotonic()
     await axis.apply_config(config)
     await axis.update_status()
 

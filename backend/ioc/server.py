@@ -154,7 +154,7 @@ async def _poll_once(link: ConsoleLink) -> None:
     for info in infos:
         record = link.axes.get(info["name"])
         if record is not None:
-            await record.apply_config(info["config"])
+            await record.apply_config(info["config"], asked_at)
             await record.apply_state(info["state"], asked_at)
 
 
